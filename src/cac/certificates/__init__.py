@@ -1,0 +1,1 @@
+"""Contraction certificates and the rewards shaped by them."""

@@ -1,0 +1,185 @@
+"""The ``cac`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from cac.eval.banks import SPLITS
+
+EXIT_USAGE = 2
+
+
+def _print_json(data: dict[str, object]) -> None:
+    print(json.dumps(data, allow_nan=False))
+
+
+def cmd_systems(args: argparse.Namespace) -> int:
+    from cac.systems import available_systems, make_system
+
+    rows = []
+    for name in available_systems():
+        s = make_system(name)
+        positions = [s.spec.state_names[i] for i in s.spec.position_idx]
+        rows.append(
+            {
+                "name": name,
+                "n": s.n,
+                "m": s.m,
+                "dt": s.dt,
+                "horizon_s": s.spec.horizon,
+                "steps": s.spec.steps,
+                "state": list(s.spec.state_names),
+                "control": list(s.spec.control_names),
+                "positions": positions,
+            }
+        )
+    if args.json:
+        _print_json({"systems": rows})
+        return 0
+    print(f"{'system':<14}{'n':>3}{'m':>3}{'dt':>7}{'T (s)':>7}  state / control")
+    for r in rows:
+        state, control = ", ".join(r["state"]), ", ".join(r["control"])
+        print(
+            f"{r['name']:<14}{r['n']:>3}{r['m']:>3}{r['dt']:>7}{r['horizon_s']:>7}  "
+            f"[{state}] / [{control}]"
+        )
+    return 0
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from cac.eval.banks import make_bank
+    from cac.eval.controllers import make_controller
+    from cac.eval.harness import evaluate
+    from cac.eval.plots import plot_tracking
+    from cac.eval.timing import inference_time_ms
+    from cac.io import atomic_write, write_json
+    from cac.systems import make_system
+
+    system = make_system(args.system)
+    controller = make_controller(args.controller, system)
+    bank = make_bank(system, args.bank)
+    result = evaluate(system, controller, bank, progress=not args.json)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write(out / "episodes.csv", lambda p: result.episodes.to_csv(p, index=False))
+    atomic_write(out / "steps.csv", lambda p: result.steps.to_csv(p, index=False))
+    plot_tracking(system, result, out / "tracking.png", f"{system.name}: {args.controller}")
+    first = result.rollout
+    from cac.sim.tracking import Observation
+
+    obs = Observation(
+        first.x[:, 0],
+        first.x_ref[:, 0],
+        bank.references.u[bank.ref_index, 0],
+        first.x.new_zeros(bank.episodes, 1),
+    )
+    summary = {
+        "system": system.name,
+        "controller": args.controller,
+        "bank": args.bank,
+        "episodes": bank.episodes,
+        "mauc_mean": result.mauc_mean,
+        "mauc_ci95": result.mauc_ci95,
+        "terminated_fraction": float(result.episodes["terminated"].mean()),
+        "inference_ms": inference_time_ms(controller, obs),
+        "out": str(out),
+    }
+    write_json(out / "summary.json", summary)
+    if args.json:
+        _print_json(summary)
+    else:
+        ci = summary["mauc_ci95"]
+        ci_text = f" ± {ci:.3f}" if ci is not None else ""
+        print(
+            f"{system.name} / {args.controller} on the {args.bank} bank "
+            f"({bank.episodes} episodes): MAUC {summary['mauc_mean']:.3f}{ci_text} (95% CI)"
+        )
+        print(f"wrote {out / 'episodes.csv'}, {out / 'steps.csv'}, {out / 'tracking.png'}")
+    return 0
+
+
+def cmd_bench_sim(args: argparse.Namespace) -> int:
+    from cac.sim.throughput import measure_throughput
+    from cac.systems import make_system
+
+    result = measure_throughput(
+        make_system(args.system),
+        args.envs,
+        args.steps,
+        seed=args.seed,
+        threads=args.threads,
+        progress=not args.json,
+    )
+    if args.json:
+        _print_json(result.as_dict())
+    else:
+        print(
+            f"{result.system}: {result.env_steps_per_s / 1e6:.2f} M env-steps/s "
+            f"({result.num_envs} envs × {result.steps} steps in {result.seconds:.2f} s, "
+            f"{result.threads} thread(s))"
+        )
+    return 0
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _seed(text: str) -> int:
+    from cac.sim.tracking import check_seed
+
+    try:
+        return check_seed(int(text))
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from cac import __version__
+
+    parser = argparse.ArgumentParser(prog="cac", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"cac {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("systems", help="list the systems and their dimensions")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_systems)
+
+    p = sub.add_parser("simulate", help="run a controller on an evaluation bank")
+    p.add_argument("--system", required=True)
+    p.add_argument("--controller", default="open-loop")
+    p.add_argument("--bank", choices=SPLITS, default="test")
+    p.add_argument("--out", required=True, help="directory for the tables, plot and summary")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("bench-sim", help="measure simulated env-steps per second")
+    p.add_argument("--system", required=True)
+    p.add_argument("--envs", type=_positive_int, default=4096)
+    p.add_argument("--steps", type=_positive_int, default=500)
+    p.add_argument("--threads", type=_positive_int, default=1)
+    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_bench_sim)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, RuntimeError, OSError) as e:
+        print(f"cac {args.command}: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

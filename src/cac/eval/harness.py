@@ -1,0 +1,144 @@
+"""Run any controller over an evaluation bank and return tidy tables (SPEC §10)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import pandas as pd
+import torch
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from cac.eval.banks import EvalBank
+from cac.eval.controllers import Controller
+from cac.eval.metrics import mauc, mean_ci95, normalised_error
+from cac.sim.tracking import TrackingEnv
+from cac.systems.base import ControlAffineSystem
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """Closed-loop trajectories of every episode of a bank, padded to L_max + 1 states.
+
+    Entries past an episode's end repeat frozen values and are excluded from every metric.
+    """
+
+    x: Tensor
+    """(E, L + 1, n) states."""
+    x_ref: Tensor
+    """(E, L + 1, n) reference states at the same index."""
+    u: Tensor
+    """(E, L, m) applied controls."""
+    error_norm: Tensor
+    """(E, L + 1) ‖xₜ − x*ₜ‖ (angles wrapped)."""
+    steps: Tensor
+    """(E,) executed steps T."""
+    terminated: Tensor
+    """(E,) bool: the episode left the box."""
+    length: Tensor
+    """(E,) its reference's length L."""
+
+
+def rollout(
+    system: ControlAffineSystem, controller: Controller, bank: EvalBank, progress: bool = False
+) -> Rollout:
+    """Run ``controller`` deterministically over every episode of ``bank`` as one batch."""
+    if bank.system != system.name:
+        raise ValueError(f"bank is for {bank.system!r}, not {system.name!r}")
+    env = TrackingEnv(system, bank.episodes, references=bank.references, autoreset=False)
+    obs = env.reset_to(bank.ref_index, bank.x_err)
+    length = env.state.length
+    xs, x_refs, us = [obs.x], [obs.x_ref], []
+    errors = [system.state_error(obs.x, obs.x_ref).norm(dim=-1)]
+    alive = torch.ones(bank.episodes, dtype=torch.bool)
+    steps = torch.zeros(bank.episodes, dtype=torch.long)
+    terminated = torch.zeros(bank.episodes, dtype=torch.bool)
+    max_steps = int(length.max())
+    with torch.no_grad():
+        for _ in tqdm(range(max_steps), desc="evaluate", disable=not progress, leave=False):
+            out = env.step(controller(obs))
+            # Finished episodes keep their last values so that padding never enters a metric.
+            a = alive[:, None]
+            xs.append(torch.where(a, out.obs.x, xs[-1]))
+            x_refs.append(torch.where(a, out.obs.x_ref, x_refs[-1]))
+            us.append(torch.where(a, out.u, us[-1] if us else out.u))
+            errors.append(torch.where(alive, out.error.norm(dim=-1), errors[-1]))
+            steps += alive.long()
+            terminated |= alive & out.terminated
+            alive &= ~(out.terminated | out.truncated)
+            obs = out.obs
+            if not bool(alive.any()):
+                break
+    return Rollout(
+        torch.stack(xs, 1),
+        torch.stack(x_refs, 1),
+        torch.stack(us, 1),
+        torch.stack(errors, 1),
+        steps,
+        terminated,
+        length,
+    )
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Tidy results of one controller on one bank."""
+
+    episodes: pd.DataFrame
+    """One row per episode: reference, error index, steps, length, terminated, mauc."""
+    steps: pd.DataFrame
+    """One row per episode and executed step t = 0 … T: time, normalised error, x, x*, u."""
+    rollout: Rollout
+
+    @property
+    def mauc_mean(self) -> float:
+        return mean_ci95(self.episodes["mauc"].to_numpy())[0]
+
+    @property
+    def mauc_ci95(self) -> float | None:
+        return mean_ci95(self.episodes["mauc"].to_numpy())[1]
+
+
+def evaluate(
+    system: ControlAffineSystem, controller: Controller, bank: EvalBank, progress: bool = False
+) -> Evaluation:
+    """Roll ``controller`` out on ``bank`` and tabulate per-episode MAUC and per-step data."""
+    r = rollout(system, controller, bank, progress)
+    norm_err = normalised_error(r.error_norm)
+    scores = mauc(norm_err, r.steps, r.length, system.dt)
+    errors = bank.episodes // bank.references.size
+    episode = torch.arange(bank.episodes)
+    episodes = pd.DataFrame(
+        {
+            "episode": episode.numpy(),
+            "reference": bank.ref_index.numpy(),
+            "initial_error": (episode % max(errors, 1)).numpy(),
+            "steps": r.steps.numpy(),
+            "length": r.length.numpy(),
+            "terminated": r.terminated.numpy(),
+            "initial_error_norm": r.error_norm[:, 0].numpy(),
+            "final_norm_error": norm_err.gather(1, r.steps[:, None]).squeeze(1).numpy(),
+            "mauc": scores.numpy(),
+        }
+    )
+    return Evaluation(episodes, _step_table(system, r, norm_err), r)
+
+
+def _step_table(system: ControlAffineSystem, r: Rollout, norm_err: Tensor) -> pd.DataFrame:
+    count, columns = r.error_norm.shape
+    t = torch.arange(columns)
+    keep = (t[None, :] <= r.steps[:, None]).flatten().numpy()
+    data: dict[str, object] = {
+        "episode": torch.arange(count).repeat_interleave(columns).numpy(),
+        "step": t.repeat(count).numpy(),
+        "time": (t * system.dt).repeat(count).numpy(),
+        "norm_error": norm_err.flatten().numpy(),
+    }
+    for i, name in enumerate(system.spec.state_names):
+        data[f"x_{name}"] = r.x[:, :, i].flatten().numpy()
+        data[f"xref_{name}"] = r.x_ref[:, :, i].flatten().numpy()
+    # u_t is the control applied from step t; the last state has none, NaN marks that in the table.
+    u = torch.cat((r.u, torch.full((count, 1, system.m), float("nan"))), dim=1)
+    for j, name in enumerate(system.spec.control_names):
+        data[f"u_{name}"] = u[:, :, j].flatten().numpy()
+    return pd.DataFrame(data)[keep].reset_index(drop=True)

@@ -1,0 +1,50 @@
+"""Tracking metrics of SPEC §10: normalised error, MAUC and confidence intervals."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+
+def normalised_error(error_norm: Tensor) -> Tensor:
+    """eₜ = ‖xₜ − x*ₜ‖ / ‖x₀ − x*₀‖. error_norm: (E, T + 1) with column 0 at t = 0."""
+    e0 = error_norm[:, :1]
+    if bool((e0 <= 0).any()):
+        bad = (e0[:, 0] <= 0).nonzero().flatten()[:8].tolist()
+        raise ValueError(f"normalised error undefined: zero initial error in episode(s) {bad}")
+    return error_norm / e0
+
+
+def mauc(norm_error: Tensor, steps: Tensor, length: Tensor, dt: float) -> Tensor:
+    """MAUC = (L / T) · dt · trapz(e₀ … e_T) per episode.
+
+    norm_error: (E, ≥ T + 1) normalised error, padded past each episode's end (ignored);
+    steps: (E,) executed steps T ≥ 1; length: (E,) reference length L in steps. → (E,)
+    """
+    steps, length = steps.to(torch.long), length.to(torch.long)
+    if bool((steps < 1).any()):
+        raise ValueError("MAUC needs at least one executed step per episode")
+    if bool((steps >= norm_error.shape[1]).any()):
+        raise ValueError("norm_error has fewer columns than an episode's executed steps + 1")
+    trapezoids = 0.5 * (norm_error[:, 1:] + norm_error[:, :-1])  # (E, columns - 1)
+    mask = torch.arange(trapezoids.shape[1]) < steps[:, None]
+    area = dt * (trapezoids * mask).sum(dim=1)
+    return length.to(area.dtype) / steps.to(area.dtype) * area
+
+
+def mean_ci95(values: Tensor | list[float]) -> tuple[float, float | None]:
+    """Mean and half-width 1.96·s/√n of its 95% interval (None for fewer than two values)."""
+    if isinstance(values, Tensor):
+        v = values.detach().to(torch.float64).flatten()
+    else:
+        v = torch.tensor(values, dtype=torch.float64).flatten()
+    if v.numel() == 0:
+        raise ValueError("mean_ci95 of no values")
+    if not bool(torch.isfinite(v).all()):
+        raise ValueError("mean_ci95 got a non-finite value")
+    mean = float(v.mean())
+    if v.numel() < 2:
+        return mean, None
+    return mean, 1.96 * float(v.std(unbiased=True)) / math.sqrt(v.numel())

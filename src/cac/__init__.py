@@ -6,3 +6,7 @@ try:
     __version__ = version("contraction-actor-critic")
 except PackageNotFoundError:  # running from a source tree that was not installed
     __version__ = "0+unknown"
+
+from cac.sim.registration import register_envs
+
+register_envs()

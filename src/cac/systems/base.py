@@ -124,7 +124,8 @@ class ControlAffineSystem:
     SPEC: ClassVar[SystemSpec]
     Params: ClassVar[type]
     constant_B: Tensor | None = None
-    """B as an (n, m) matrix where it does not depend on x (lets xdot skip a batched matmul)."""
+    """B as an (n, m) float64 matrix where it does not depend on x (xdot then skips a batched
+    matmul); cast to the dtype of x on use, so float64 computations stay exact."""
 
     def __init__(self, params: Any | None = None) -> None:
         self.spec = self.SPEC

@@ -42,7 +42,7 @@ class Car(ControlAffineSystem):
     PX, PY, THETA, V = range(4)
     OMEGA, ACC = range(2)
 
-    constant_B = torch.tensor([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    constant_B = torch.tensor([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1.0]], dtype=torch.float64)
 
     def f(self, x: Tensor) -> Tensor:
         theta, v = x[:, self.THETA], x[:, self.V]

@@ -108,12 +108,12 @@ class NeuralLander(ControlAffineSystem):
     PX, PY, PZ, VX, VY, VZ = range(6)
     AX, AY, AZ = range(3)
 
-    constant_B = torch.cat((torch.zeros(3, 3), torch.eye(3)))
-    _COEFFS = torch.tensor(FA_COEFFS)
+    constant_B = torch.cat((torch.zeros(3, 3), torch.eye(3))).double()
+    _COEFFS = torch.tensor(FA_COEFFS, dtype=torch.float64)
 
     def __init__(self, params: NeuralLanderParams | None = None) -> None:
         super().__init__(params)
-        self._gravity = torch.tensor([0.0, 0.0, self.params.gravity])
+        self._gravity = torch.tensor([0.0, 0.0, self.params.gravity], dtype=torch.float64)
 
     def aero_force(self, x: Tensor) -> Tensor:
         """Residual aerodynamic force F_a(z, v) in newtons. x: (N, 6) → (N, 3)."""

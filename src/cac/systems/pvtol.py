@@ -74,4 +74,6 @@ class PVTOL(ControlAffineSystem):
     def __init__(self, params: PVTOLParams | None = None) -> None:
         super().__init__(params)
         inv_m, lever = 1.0 / self.params.mass, self.params.arm / self.params.inertia
-        self.constant_B = torch.tensor([[0.0, 0.0]] * 4 + [[inv_m, inv_m], [lever, -lever]])
+        self.constant_B = torch.tensor(
+            [[0.0, 0.0]] * 4 + [[inv_m, inv_m], [lever, -lever]], dtype=torch.float64
+        )

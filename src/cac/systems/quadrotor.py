@@ -50,7 +50,7 @@ class Quadrotor(ControlAffineSystem):
     PX, PY, PZ, VX, VY, VZ, THRUST, THETA_X, THETA_Y, THETA_Z = range(10)
     THRUST_RATE, ROLL_RATE, PITCH_RATE, YAW_RATE = range(4)
 
-    constant_B = torch.cat((torch.zeros(6, 4), torch.eye(4)))
+    constant_B = torch.cat((torch.zeros(6, 4), torch.eye(4))).double()
 
     def f(self, x: Tensor) -> Tensor:
         thrust, tx, ty = x[:, self.THRUST], x[:, self.THETA_X], x[:, self.THETA_Y]

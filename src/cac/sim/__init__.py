@@ -1,0 +1,1 @@
+"""Batched tracking simulator, reference trajectories and gymnasium adapters."""

@@ -24,12 +24,12 @@ def test_registry_lists_the_five_systems():
 
 
 def test_unknown_system_lists_valid_names():
-    with pytest.raises(ValueError, match="unknown system 'dubins'.*car, pvtol"):
+    with pytest.raises(ValueError, match=r"unknown system 'dubins'.*car, pvtol"):
         make_system("dubins")
 
 
 def test_unknown_constant_is_named():
-    with pytest.raises(ValueError, match="pvtol has no constant masss.*mass"):
+    with pytest.raises(ValueError, match=r"pvtol has no constant masss.*mass"):
         make_system("pvtol", masss=1.0)
 
 

@@ -79,11 +79,11 @@ def _car_env(x_ref0, u=(0.0, 0.0), steps=10, N=1):
     from cac.sim.references import rollout_references
 
     bank = rollout_references(car, torch.tensor([x_ref0] * N), u_ref)
-    return car, TrackingEnv(car, N, references=bank, autoreset=False)
+    return TrackingEnv(car, N, references=bank, autoreset=False)
 
 
 def test_applied_control_is_clipped_to_U():
-    car, env = _car_env([0.0, 0.0, 0.0, 1.5])
+    env = _car_env([0.0, 0.0, 0.0, 1.5])
     env.reset_to(torch.zeros(1, dtype=torch.long), torch.zeros(1, 4))
     out = env.step(torch.tensor([[100.0, -100.0]]))
     torch.testing.assert_close(out.u, torch.tensor([[3.0, -3.0]]))
@@ -92,7 +92,7 @@ def test_applied_control_is_clipped_to_U():
 
 
 def test_order_terminate_then_clip_then_score():
-    car, env = _car_env([4.0, 0.0, 0.0, 1.5], steps=40)
+    env = _car_env([4.0, 0.0, 0.0, 1.5], steps=40)
     env.reset_to(torch.zeros(1, dtype=torch.long), torch.tensor([[0.98, 0.0, 0.0, 0.5]]))
     out = env.step(torch.zeros(1, 2))  # p_x: 4.98 + 0.03·2.0 = 5.04 ≥ 5: terminated
     assert bool(out.terminated[0]) and not bool(out.truncated[0])
@@ -105,7 +105,7 @@ def test_order_terminate_then_clip_then_score():
 
 
 def test_non_position_coordinate_is_clipped_without_termination():
-    car, env = _car_env([0.0, 0.0, 0.0, 1.5])
+    env = _car_env([0.0, 0.0, 0.0, 1.5])
     env.reset_to(torch.zeros(1, dtype=torch.long), torch.tensor([[0.0, 0.0, 0.0, 0.5]]))
     out = env.step(torch.tensor([[0.0, 3.0]]))  # v = 2.0 + 0.09 > 2: clipped, not terminal
     assert not bool(out.terminated[0])
@@ -113,7 +113,7 @@ def test_non_position_coordinate_is_clipped_without_termination():
 
 
 def test_truncation_at_the_end_of_the_reference():
-    car, env = _car_env([0.0, 0.0, 0.0, 1.5], steps=5)
+    env = _car_env([0.0, 0.0, 0.0, 1.5], steps=5)
     env.reset_to(torch.zeros(1, dtype=torch.long), torch.zeros(1, 4))
     flags = [env.step(torch.zeros(1, 2)) for _ in range(5)]
     assert [bool(f.truncated[0]) for f in flags] == [False] * 4 + [True]
@@ -136,24 +136,22 @@ def test_observation_fields_share_the_step_index():
 
 
 def test_autoreset_starts_new_episodes_and_keeps_final_observation():
-    car, env = _car_env([4.9, 0.0, 0.0, 1.5], steps=50, N=4)
+    env = _car_env([4.9, 0.0, 0.0, 1.5], steps=50, N=4)
     env.autoreset = True
     env.reset(0)
     for _ in range(60):
-        x_before = env.state.x.clone()
         out = env.step(torch.zeros(4, 2))
         done = out.terminated | out.truncated
         if bool(done.any()):
             break
     assert bool(done.any())
     assert bool((env.state.k[done] == 0).all()) and bool((out.obs.t[done] == 0).all())
-    assert not torch.equal(out.final_obs.x[done], out.obs.x[done])
-    # The final observation is the state the step reached, the new one starts at x*₀ + xₑ₀.
-    torch.testing.assert_close(
-        out.obs.x[done],
-        env.bank.x[env.state.ref[done], 0] + (out.obs.x[done] - out.obs.x_ref[done]),
-    )
-    assert bool((out.final_obs.x[done, 0] >= 4.9).all()) and x_before.shape == (4, 4)
+    # The final observation is the state the step reached (at the x = 5 wall) ...
+    assert bool((out.final_obs.x[done, 0] == 5.0).all())
+    # ... the new one starts at x*₀ + xₑ₀ with xₑ₀ in Xₑ.
+    start_err = out.obs.x[done] - env.bank.x[env.state.ref[done], 0]
+    assert bool((start_err.abs() <= 1.0 + 1e-6).all())
+    torch.testing.assert_close(out.obs.x_ref[done], env.bank.x[env.state.ref[done], 0])
 
 
 def test_initial_state_is_not_clipped():
@@ -162,7 +160,6 @@ def test_initial_state_is_not_clipped():
     obs = env.reset(0)
     v = obs.x[:, car.V]
     assert float(v.min()) < 1.0 and float(v.max()) > 2.0  # v*₀ = 1.5, xₑ ~ U(±1)
-    torch.testing.assert_close(obs.x - obs.x_ref, obs.x - obs.x_ref)
     err = obs.x - obs.x_ref
     assert bool((err >= car.xe_min - 1e-6).all()) and bool((err <= car.xe_max + 1e-6).all())
 

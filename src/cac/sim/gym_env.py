@@ -22,12 +22,21 @@ from cac.systems import ControlAffineSystem, make_system
 
 
 def observation_space(system: ControlAffineSystem) -> spaces.Dict:
-    """Dict space of one observation. x is unbounded: x₀ = x*₀ + xₑ₀ may lie outside X."""
+    """Dict space of one observation.
+
+    x lies in X after the first step, but x₀ = x*₀ + xₑ₀ is not clipped, so its box also
+    covers X₀ + Xₑ (wrapped angles stay in [0, 2π]).
+    """
     n, m = system.n, system.m
+    x_lo = torch.minimum(system.x_min, system.x0_min + system.xe_min)
+    x_hi = torch.maximum(system.x_max, system.x0_max + system.xe_max)
+    x_lo = torch.where(system.wrapped_mask, system.x_min, x_lo).numpy()
+    x_hi = torch.where(system.wrapped_mask, system.x_max, x_hi).numpy()
+    x_ref_lo, x_ref_hi = system.x_min.numpy(), system.x_max.numpy()
     return spaces.Dict(
         {
-            "x": spaces.Box(-np.inf, np.inf, (n,), np.float32),
-            "x_ref": spaces.Box(-np.inf, np.inf, (n,), np.float32),
+            "x": spaces.Box(x_lo, x_hi, (n,), np.float32),
+            "x_ref": spaces.Box(x_ref_lo, x_ref_hi, (n,), np.float32),
             "u_ref": spaces.Box(system.u_min.numpy(), system.u_max.numpy(), (m,), np.float32),
             "t": spaces.Box(0.0, 1.0, (1,), np.float32),
         }

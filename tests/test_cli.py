@@ -1,0 +1,65 @@
+import json
+import subprocess
+import sys
+
+import pandas as pd
+import pytest
+
+from cac.cli import main
+
+
+def _json(capsys):
+    return json.loads(capsys.readouterr().out)
+
+
+def test_systems(capsys):
+    assert main(["systems"]) == 0
+    text = capsys.readouterr().out
+    assert "quadrotor" in text and "10" in text
+    assert main(["systems", "--json"]) == 0
+    rows = _json(capsys)["systems"]
+    assert (rows[0]["name"], rows[0]["n"], rows[0]["m"]) == ("car", 4, 2)
+
+
+def test_simulate_writes_tables_plot_and_json(tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["simulate", "--system", "car", "--controller", "open-loop", "--out", str(out)]
+    assert main([*args, "--json"]) == 0
+    summary = _json(capsys)
+    assert summary["mauc_mean"] > 0 and summary["mauc_ci95"] > 0
+    assert summary["episodes"] == 100 and summary["inference_ms"] > 0
+    episodes = pd.read_csv(out / "episodes.csv")
+    assert len(episodes) == 100
+    assert episodes["mauc"].mean() == pytest.approx(summary["mauc_mean"])
+    assert (out / "steps.csv").stat().st_size > 0
+    assert (out / "tracking.png").read_bytes()[:4] == b"\x89PNG"
+    assert json.loads((out / "summary.json").read_text()) == summary
+    assert main(args) == 0
+    assert "MAUC" in capsys.readouterr().out
+
+
+def test_bench_sim_json(capsys):
+    assert main(["bench-sim", "--system", "pvtol", "--envs", "64", "--steps", "5", "--json"]) == 0
+    result = _json(capsys)
+    assert result["env_steps_per_s"] > 0 and result["num_envs"] == 64
+
+
+def test_bad_input_gives_one_line_errors(tmp_path, capsys):
+    assert main(["simulate", "--system", "boat", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "unknown system 'boat'" in err
+    with pytest.raises(SystemExit):
+        main(["bench-sim", "--system", "car", "--seed", "-3"])
+    assert "seed must be an integer" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["bench-sim", "--system", "car", "--envs", "0"])
+
+
+def test_console_script_runs():
+    done = subprocess.run(
+        [sys.executable, "-m", "cac.cli", "systems", "--json"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert json.loads(done.stdout)["systems"][4]["name"] == "turtlebot"

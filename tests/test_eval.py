@@ -1,0 +1,77 @@
+import pytest
+import torch
+
+from cac.eval.banks import bank_seed, make_bank
+from cac.eval.controllers import OpenLoop, make_controller
+from cac.eval.harness import evaluate, rollout
+from cac.eval.metrics import mauc
+from cac.eval.timing import inference_time_ms
+from cac.sim.tracking import MAX_SEED, Observation
+from cac.systems import available_systems, make_system
+
+
+def test_banks_are_fixed_and_disjoint_from_run_seeds():
+    car = make_system("car")
+    a, b = make_bank(car, "test"), make_bank(car, "test")
+    assert torch.equal(a.references.x, b.references.x) and torch.equal(a.x_err, b.x_err)
+    v = make_bank(car, "validation")
+    assert not torch.equal(a.references.x, v.references.x)
+    assert a.episodes == 100 and a.references.size == 10
+    seeds = {bank_seed(s, split) for s in available_systems() for split in ("test", "validation")}
+    assert len(seeds) == 10 and min(seeds) > MAX_SEED
+    with pytest.raises(ValueError, match="unknown bank 'train'"):
+        bank_seed("car", "train")
+
+
+def test_bank_errors_lie_in_Xe(system):
+    bank = make_bank(system, "validation")
+    assert bool((bank.x_err >= system.xe_min).all()) and bool((bank.x_err <= system.xe_max).all())
+
+
+def test_evaluation_tables_and_mauc(system):
+    bank = make_bank(system, "test", references=3, errors=2)
+    result = evaluate(system, OpenLoop(system.m), bank)
+    ep = result.episodes
+    assert len(ep) == 6 and list(ep["reference"]) == [0, 0, 1, 1, 2, 2]
+    assert len(result.steps) == int((ep["steps"] + 1).sum())
+    r = result.rollout
+    expected = mauc(r.error_norm / r.error_norm[:, :1], r.steps, r.length, system.dt)
+    torch.testing.assert_close(torch.tensor(ep["mauc"].to_numpy()), expected)
+    # A step row holds the state, the reference and the control at the same t.
+    row = result.steps[(result.steps.episode == 1) & (result.steps.step == 2)].iloc[0]
+    name = system.spec.state_names[0]
+    assert row[f"x_{name}"] == pytest.approx(float(r.x[1, 2, 0]))
+    assert row[f"xref_{name}"] == pytest.approx(float(r.x_ref[1, 2, 0]))
+    assert bool((ep["steps"] <= ep["length"]).all())
+    assert bool((ep.loc[~ep["terminated"], "steps"] == ep.loc[~ep["terminated"], "length"]).all())
+
+
+def test_zero_feedback_from_the_reference_start_tracks_exactly(system):
+    bank = make_bank(system, "test", references=2, errors=1)
+    exact = type(bank)(
+        bank.system, bank.split, bank.references, bank.ref_index, torch.zeros_like(bank.x_err)
+    )
+    r = rollout(system, OpenLoop(system.m), exact)
+    assert float(r.error_norm.abs().max()) == 0.0
+
+
+def test_rollout_rejects_another_systems_bank():
+    with pytest.raises(ValueError, match="bank is for 'car'"):
+        rollout(make_system("pvtol"), OpenLoop(2), make_bank(make_system("car")))
+
+
+def test_unknown_controller():
+    with pytest.raises(ValueError, match=r"unknown controller 'pid'.*open-loop"):
+        make_controller("pid", make_system("car"))
+
+
+def test_inference_time_is_positive_and_uses_one_state():
+    seen = []
+
+    def controller(obs: Observation):
+        seen.append(obs.x.shape[0])
+        return torch.zeros(obs.x.shape[0], 2)
+
+    obs = Observation(torch.zeros(5, 4), torch.zeros(5, 4), torch.zeros(5, 2), torch.zeros(5, 1))
+    ms = inference_time_ms(controller, obs, warmup=2, repeats=5)
+    assert ms > 0 and set(seen) == {1} and torch.get_num_threads() >= 1

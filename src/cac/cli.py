@@ -53,7 +53,7 @@ def cmd_systems(args: argparse.Namespace) -> int:
 def cmd_simulate(args: argparse.Namespace) -> int:
     from cac.eval.banks import make_bank
     from cac.eval.controllers import make_controller
-    from cac.eval.harness import evaluate
+    from cac.eval.harness import bank_env, evaluate
     from cac.eval.plots import plot_tracking
     from cac.eval.timing import inference_time_ms
     from cac.io import atomic_write, write_json
@@ -68,15 +68,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     atomic_write(out / "episodes.csv", lambda p: result.episodes.to_csv(p, index=False))
     atomic_write(out / "steps.csv", lambda p: result.steps.to_csv(p, index=False))
     plot_tracking(system, result, out / "tracking.png", f"{system.name}: {args.controller}")
-    first = result.rollout
-    from cac.sim.tracking import Observation
-
-    obs = Observation(
-        first.x[:, 0],
-        first.x_ref[:, 0],
-        bank.references.u[bank.ref_index, 0],
-        first.x.new_zeros(bank.episodes, 1),
-    )
+    _, first_obs = bank_env(system, bank)
     summary = {
         "system": system.name,
         "controller": args.controller,
@@ -85,7 +77,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         "mauc_mean": result.mauc_mean,
         "mauc_ci95": result.mauc_ci95,
         "terminated_fraction": float(result.episodes["terminated"].mean()),
-        "inference_ms": inference_time_ms(controller, obs),
+        "inference_ms": inference_time_ms(controller, first_obs),
         "out": str(out),
     }
     write_json(out / "summary.json", summary)

@@ -38,11 +38,6 @@ _BUILTIN: dict[str, Callable[[ControlAffineSystem], Controller]] = {
 }
 
 
-def builtin_controllers() -> list[str]:
-    """Names of the controllers that need no training."""
-    return list(_BUILTIN)
-
-
 def make_controller(name: str, system: ControlAffineSystem) -> Controller:
     """The built-in controller ``name`` for ``system``."""
     if name not in _BUILTIN:

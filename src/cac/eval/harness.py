@@ -12,7 +12,7 @@ from tqdm.auto import tqdm
 from cac.eval.banks import EvalBank
 from cac.eval.controllers import Controller
 from cac.eval.metrics import mauc, mean_ci95, normalised_error
-from cac.sim.tracking import TrackingEnv
+from cac.sim.tracking import Observation, TrackingEnv
 from cac.systems.base import ControlAffineSystem
 
 
@@ -39,14 +39,19 @@ class Rollout:
     """(E,) its reference's length L."""
 
 
+def bank_env(system: ControlAffineSystem, bank: EvalBank) -> tuple[TrackingEnv, Observation]:
+    """An environment placed at the start of every episode of ``bank``, and its observation."""
+    if bank.system != system.name:
+        raise ValueError(f"bank is for {bank.system!r}, not {system.name!r}")
+    env = TrackingEnv(system, bank.episodes, references=bank.references, autoreset=False)
+    return env, env.reset_to(bank.ref_index, bank.x_err)
+
+
 def rollout(
     system: ControlAffineSystem, controller: Controller, bank: EvalBank, progress: bool = False
 ) -> Rollout:
     """Run ``controller`` deterministically over every episode of ``bank`` as one batch."""
-    if bank.system != system.name:
-        raise ValueError(f"bank is for {bank.system!r}, not {system.name!r}")
-    env = TrackingEnv(system, bank.episodes, references=bank.references, autoreset=False)
-    obs = env.reset_to(bank.ref_index, bank.x_err)
+    env, obs = bank_env(system, bank)
     length = env.state.length
     xs, x_refs, us = [obs.x], [obs.x_ref], []
     errors = [system.state_error(obs.x, obs.x_ref).norm(dim=-1)]

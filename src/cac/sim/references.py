@@ -62,11 +62,6 @@ class ReferenceBank:
         rows = self._packed.index_select(0, ref * steps + torch.clamp(k, max=steps - 1))
         return rows[:, :n], rows[:, n:]
 
-    def select(self, index: Tensor | list[int]) -> ReferenceBank:
-        """The references at ``index``, as a new bank."""
-        index = torch.as_tensor(index, dtype=torch.long)
-        return ReferenceBank(self.x[index], self.u[index], self.length[index])
-
 
 def uniform(low: Tensor, high: Tensor, count: int, generator: torch.Generator) -> Tensor:
     """``count`` draws from the box [low, high]: (count, d)."""

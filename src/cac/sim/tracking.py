@@ -1,10 +1,9 @@
 """Batched tracking simulator: N environments as one tensor (SPEC §2, §5).
 
-The step is split into pure functions of an explicit :class:`SimState` (``observe``,
-``transition``) and a thin stateful :class:`TrackingEnv` that owns the random generator and
-resets finished environments. One step, in order: u = u*ₖ + δu → clip to U → Euler step →
-terminate if a position coordinate reached its bound → clip to X → error and reward of the new
-state against x*ₖ₊₁.
+The step is a pure function (:func:`transition`) of an explicit :class:`SimState`; a thin
+stateful :class:`TrackingEnv` owns the random generator and resets finished environments.
+One step, in order: u = u*ₖ + δu → clip to U → Euler step → terminate if a position coordinate
+reached its bound → clip to X → error and reward of the new state against x*ₖ₊₁.
 """
 
 from __future__ import annotations
@@ -90,12 +89,6 @@ def check_action(delta_u: Tensor, num_envs: int, m: int) -> Tensor:
             bad = (~finite).nonzero().flatten()[:8].tolist()
             raise ValueError(f"delta_u is not finite in environment(s) {bad}; no state was changed")
     return delta_u
-
-
-def observe(bank: ReferenceBank, state: SimState) -> Observation:
-    """The observation (xₖ, x*ₖ, u*ₖ, k / L_max) of every environment."""
-    x_ref, u_ref = bank.at(state.ref, state.k)
-    return Observation(state.x, x_ref, u_ref, normalised_time(state.k, bank.max_steps, state.x))
 
 
 def normalised_time(k: Tensor, max_steps: int, like: Tensor) -> Tensor:

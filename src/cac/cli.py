@@ -117,6 +117,31 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_fit_dynamics(args: argparse.Namespace) -> int:
+    from cac.algos.fit_dynamics import DynamicsConfig, fit_and_report, save_dynamics
+
+    config = DynamicsConfig(
+        system=args.system,
+        seed=args.seed,
+        steps=args.steps,
+        train_transitions=args.transitions,
+        heldout_transitions=max(1, args.transitions // 10),
+    )
+    result = fit_and_report(config, progress=not args.json)
+    save_dynamics(args.out, config, result)
+    m = dict(result.metrics, out=str(args.out))
+    if args.json:
+        _print_json(m)
+    else:
+        print(
+            f"{m['system']}: held-out MSE {m['heldout_mse']:.4g}, relative error "
+            f"{m['heldout_rel_error']:.3f}; uniform over X×U: MSE {m['uniform_mse']:.4g}, "
+            f"relative error {m['uniform_rel_error']:.3f} "
+            f"({m['train_seconds']:.0f} s training); saved to {args.out}"
+        )
+    return 0
+
+
 def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -160,6 +185,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_bench_sim)
+
+    p = sub.add_parser("fit-dynamics", help="learn f̂, B̂ from simulator transitions")
+    p.add_argument("--system", required=True)
+    p.add_argument("--out", required=True, help="directory for model.pt, config and metrics")
+    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--steps", type=_positive_int, default=4000, help="gradient steps")
+    p.add_argument("--transitions", type=_positive_int, default=200_000)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_fit_dynamics)
     return parser
 
 

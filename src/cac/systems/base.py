@@ -127,8 +127,8 @@ class ControlAffineSystem:
     """B as an (n, m) float64 matrix where it does not depend on x (xdot then skips a batched
     matmul); cast to the dtype of x on use, so float64 computations stay exact."""
 
-    def __init__(self, params: Any | None = None) -> None:
-        self.spec = self.SPEC
+    def __init__(self, params: Any | None = None, *, spec: SystemSpec | None = None) -> None:
+        self.spec = self.SPEC if spec is None else spec
         self.params = self.Params() if params is None else params
         if not isinstance(self.params, self.Params):
             raise TypeError(f"{self.spec.name}: params must be {self.Params.__name__}")

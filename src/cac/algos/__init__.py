@@ -1,0 +1,1 @@
+"""Training procedures: one config dataclass and one entry point per algorithm."""

@@ -1,0 +1,1 @@
+"""Neural networks: MLPs, the learned dynamics model, the contraction metric generator."""

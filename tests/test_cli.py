@@ -63,3 +63,23 @@ def test_console_script_runs():
         check=True,
     )
     assert json.loads(done.stdout)["systems"][4]["name"] == "turtlebot"
+
+
+def test_fit_dynamics_json(tmp_path, capsys):
+    out = tmp_path / "dyn"
+    argv = [
+        "fit-dynamics",
+        "--system",
+        "turtlebot",
+        "--out",
+        str(out),
+        "--steps",
+        "3",
+        "--transitions",
+        "500",
+        "--json",
+    ]
+    assert main(argv) == 0
+    m = _json(capsys)
+    assert m["heldout_mse"] >= 0 and m["heldout_rel_error"] >= 0 and m["uniform_mse"] >= 0
+    assert {p.name for p in out.iterdir()} == {"config.json", "model.pt", "metrics.json"}

@@ -171,7 +171,7 @@ def fit_dynamics(
     """Train f̂, B̂ on Eq. (8) from transitions of ``sim``; report held-out errors."""
     data_seed, heldout_seed, net_seed = _streams(config.seed)
     start = time.perf_counter()
-    train = collect_transitions(sim, config.train_transitions, config.noise, data_seed % 2**32)
+    train = collect_transitions(sim, config.train_transitions, config.noise, data_seed)
     heldout = collect_transitions(sim, config.heldout_transitions, config.noise, heldout_seed)
     collect_s = time.perf_counter() - start
 

@@ -10,16 +10,10 @@ system in under 3 minutes each on a 2-core machine.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
-from datetime import datetime, timezone
 from pathlib import Path
 
-import torch
-
-from cac import __version__
 from cac.algos.fit_dynamics import DynamicsConfig, fit_and_report
-from cac.io import write_json, write_text
+from cac.runtime import machine_info, write_report
 from cac.systems import available_systems
 
 
@@ -44,25 +38,15 @@ def main() -> None:
             f"{m['uniform_mse']:.4f} | {m['uniform_rel_error']:.3f} | "
             f"{m['collect_seconds']:.1f} | {m['train_seconds']:.1f} |"
         )
-    machine = {
-        "platform": platform.platform(),
-        "cpus": os.cpu_count(),
-        "torch threads": torch.get_num_threads(),
-        "torch": torch.__version__,
-        "cac": __version__,
-        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "command": f"python benchmarks/fit_dynamics.py --steps {args.steps}",
-    }
-    text = (
-        "# Learned dynamics: held-out error per system (seed 0)\n\n"
-        + "\n".join(lines)
-        + "\n\n"
-        + "\n".join(f"- {k}: {v}" for k, v in machine.items())
-        + "\n"
+    machine = machine_info(f"python benchmarks/fit_dynamics.py --steps {args.steps}")
+    text = write_report(
+        args.out,
+        "fit_dynamics",
+        "Learned dynamics: held-out error per system (seed 0)",
+        lines,
+        machine,
+        rows,
     )
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_text(args.out / "fit_dynamics.md", text)
-    write_json(args.out / "fit_dynamics.json", {"machine": machine, "results": rows})
     print(text)
 
 

@@ -10,15 +10,9 @@ runs (the machine is shared, so the best run is the least disturbed one).
 from __future__ import annotations
 
 import argparse
-import os
-import platform
-from datetime import datetime, timezone
 from pathlib import Path
 
-import torch
-
-from cac import __version__
-from cac.io import write_json, write_text
+from cac.runtime import machine_info, write_report
 from cac.sim.throughput import measure_throughput
 from cac.systems import available_systems, make_system
 
@@ -41,16 +35,9 @@ def main() -> None:
             rows.append(best.as_dict())
             print(f"{name:<13} N={n:<5} {best.env_steps_per_s / 1e6:8.3f} M env-steps/s")
 
-    machine = {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpus": os.cpu_count(),
-        "torch": torch.__version__,
-        "cac": __version__,
-        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "command": f"python benchmarks/sim_throughput.py --steps {args.steps} "
-        f"--repeats {args.repeats}",
-    }
+    machine = machine_info(
+        f"python benchmarks/sim_throughput.py --steps {args.steps} --repeats {args.repeats}"
+    )
     table = ["| system | " + " | ".join(f"N = {n}" for n in SIZES) + " |"]
     table.append("|---|" + "---:|" * len(SIZES))
     for name in available_systems():
@@ -60,16 +47,14 @@ def main() -> None:
             + " | ".join(f"{r['env_steps_per_s'] / 1e6:.3f} M/s" for r in cells)
             + " |"
         )
-    text = (
-        "# Simulation throughput (env-steps per second, one thread)\n\n"
-        + "\n".join(table)
-        + "\n\n"
-        + "\n".join(f"- {k}: {v}" for k, v in machine.items())
-        + "\n"
+    text = write_report(
+        args.out,
+        "sim_throughput",
+        "Simulation throughput (env-steps per second, one thread)",
+        table,
+        machine,
+        rows,
     )
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_text(args.out / "sim_throughput.md", text)
-    write_json(args.out / "sim_throughput.json", {"machine": machine, "results": rows})
     print(text)
 
 

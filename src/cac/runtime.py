@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import torch
 
@@ -17,3 +18,37 @@ def num_threads(count: int = 1) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(previous)
+
+
+def machine_info(command: str) -> dict[str, object]:
+    """Where and how a benchmark ran: platform, cores, versions, date and the command."""
+    import os
+    import platform
+    from datetime import datetime, timezone
+
+    from cac import __version__
+
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "torch threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "cac": __version__,
+        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "command": command,
+    }
+
+
+def write_report(
+    out: Path, stem: str, title: str, table: list[str], machine: dict, rows: list
+) -> str:
+    """Write ``stem``.md (title, Markdown table, machine) and ``stem``.json under ``out``."""
+    from cac.io import write_json, write_text
+
+    text = f"# {title}\n\n" + "\n".join(table) + "\n\n"
+    text += "\n".join(f"- {k}: {v}" for k, v in machine.items()) + "\n"
+    out.mkdir(parents=True, exist_ok=True)
+    write_text(out / f"{stem}.md", text)
+    write_json(out / f"{stem}.json", {"machine": machine, "results": rows})
+    return text

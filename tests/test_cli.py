@@ -83,3 +83,32 @@ def test_fit_dynamics_json(tmp_path, capsys):
     m = _json(capsys)
     assert m["heldout_mse"] >= 0 and m["heldout_rel_error"] >= 0 and m["uniform_mse"] >= 0
     assert {p.name for p in out.iterdir()} == {"config.json", "model.pt", "metrics.json"}
+
+
+def test_certify_report_with_and_without_policy(tmp_path, capsys):
+    from cac.certificates.metric import MetricGenerator, save_metric
+    from cac.models.policy import GaussianPolicy, PolicyConfig, save_policy
+    from cac.systems import make_system
+
+    dyn = tmp_path / "dyn"
+    fit = ["fit-dynamics", "--system", "car", "--out", str(dyn), "--steps", "3"]
+    assert main([*fit, "--transitions", "500", "--json"]) == 0
+    capsys.readouterr()
+    save_metric(tmp_path / "metric.pt", MetricGenerator.for_system(make_system("car")))
+    save_policy(tmp_path / "policy.pt", GaussianPolicy(PolicyConfig("car")))
+    base = ["certify", "--dynamics", str(dyn), "--metric", str(tmp_path / "metric.pt")]
+    assert main([*base, "--samples", "64", "--json", "--out", str(tmp_path / "c.json")]) == 0
+    report = _json(capsys)
+    assert report == json.loads((tmp_path / "c.json").read_text())
+    assert report["controller"].startswith("open loop")
+    for states in ("uniform", "trajectory"):
+        for model in ("learned", "true"):
+            s = report[states][model]
+            assert s["states"] == 64 and 0 <= s["C_M_negative_fraction"] <= 1
+            assert s["C_W1_max_eig"]["median"] <= s["C_W1_max_eig"]["p95"]
+    assert main([*base, "--policy", str(tmp_path / "policy.pt"), "--samples", "32"]) == 0
+    assert "controller: policy mean" in capsys.readouterr().out
+
+    save_metric(tmp_path / "pvtol.pt", MetricGenerator.for_system(make_system("pvtol")))
+    assert main(["certify", "--dynamics", str(dyn), "--metric", str(tmp_path / "pvtol.pt")]) == 2
+    assert "the dynamics are for car, the metric for pvtol" in capsys.readouterr().err

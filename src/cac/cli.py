@@ -142,6 +142,35 @@ def cmd_fit_dynamics(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_certify(args: argparse.Namespace) -> int:
+    from cac.algos.fit_dynamics import load_dynamics
+    from cac.certificates.metric import load_metric
+    from cac.certificates.report import certify, format_report
+    from cac.io import write_json
+    from cac.models.policy import load_policy
+    from cac.systems import make_system
+
+    learned = load_dynamics(args.dynamics)
+    cmg = load_metric(args.metric)
+    policy = None if args.policy is None else load_policy(args.policy)
+    if cmg.config.system != learned.name or (policy and policy.config.system != learned.name):
+        raise ValueError(
+            f"the dynamics are for {learned.name}, the metric for {cmg.config.system}"
+            + (f", the policy for {policy.config.system}" if policy else "")
+        )
+    report = certify(
+        learned, make_system(learned.name), cmg, policy, args.lam, args.samples, args.seed
+    )
+    report.update(dynamics=str(args.dynamics), metric=str(args.metric), policy=args.policy)
+    if args.out:
+        write_json(Path(args.out), report)
+    if args.json:
+        _print_json(report)
+    else:
+        print(format_report(report))
+    return 0
+
+
 def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -194,6 +223,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--transitions", type=_positive_int, default=200_000)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_fit_dynamics)
+
+    p = sub.add_parser("certify", help="check the CCM conditions of a metric on held-out states")
+    p.add_argument("--dynamics", required=True, help="directory written by fit-dynamics")
+    p.add_argument("--metric", required=True, help="metric checkpoint (metric.pt)")
+    p.add_argument("--policy", help="policy checkpoint; without it δu = 0")
+    p.add_argument("--lam", type=float, default=0.5, help="contraction rate λ")
+    p.add_argument("--samples", type=_positive_int, default=2048, help="states per set")
+    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--out", help="also write the report as JSON to this file")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_certify)
     return parser
 
 

@@ -221,12 +221,17 @@ class ControlAffineSystem:
 
     def state_error(self, x: Tensor, x_ref: Tensor) -> Tensor:
         """Tracking error δx = x − x* with wrapped angles mapped to (−π, π]. (N, n) → (N, n)."""
-        e = x - x_ref
         if not self.spec.wrapped_idx:
-            return e
-        # π − ((π − e) mod 2π) lies in (−π, π] and equals e modulo 2π.
-        e_wrapped = math.pi - torch.remainder(math.pi - e, 2 * math.pi)
-        return torch.where(self.wrapped_mask.to(e.device), e_wrapped, e)
+            return x - x_ref
+        return wrapped_difference(x, x_ref, self.wrapped_mask)
+
+
+def wrapped_difference(x: Tensor, x_ref: Tensor, wrapped: Tensor) -> Tensor:
+    """x − x* with the coordinates where ``wrapped``: (n,) bool is set mapped to (−π, π]."""
+    e = x - x_ref
+    # π − ((π − e) mod 2π) lies in (−π, π] and equals e modulo 2π.
+    e_wrapped = math.pi - torch.remainder(math.pi - e, 2 * math.pi)
+    return torch.where(wrapped.to(e.device), e_wrapped, e)
 
 
 def null_space_basis(B: Tensor) -> Tensor:

@@ -1,0 +1,153 @@
+"""Control contraction metric residuals C_M, C_W1, C_W2ʲ (paper Eq. 3–5; SPEC §7).
+
+Everything here is a pure function of a metric function W(·), a control-affine model (a true
+system or a learned one: the same interface), an optional feedback policy and the batch
+(x, x*, u*). Jacobians come from ``torch.func`` (vmap of jacrev) and Lie derivatives of W from a
+JVP of the metric function with respect to its input x; nothing loops over the batch or over
+matrix entries.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+from torch.func import jacrev, jvp, vmap
+
+from cac.certificates.metric import MetricFn, metric_inverse
+from cac.systems.base import ControlAffineSystem
+from cac.systems.derivatives import batched_jacobian
+
+FeedbackFn = Callable[[Tensor, Tensor, Tensor, Tensor], Tensor]
+"""δu = π(x, x*, u*, t): (N, n), (N, n), (N, m), (N, 1) → (N, m), rows independent."""
+
+
+class ClosedLoop(NamedTuple):
+    """The model and the controller around a batch of states: everything the residuals need."""
+
+    f: Tensor
+    """f(x): (N, n)."""
+    B: Tensor
+    """B(x): (N, n, m)."""
+    B_perp: Tensor
+    """Orthonormal basis of the null space of Bᵀ: (N, n, n − m)."""
+    df_dx: Tensor
+    """∂f/∂x: (N, n, n)."""
+    dB_dx: Tensor
+    """∂B/∂x: (N, n, m, n); [:, :, j, :] is ∂bⱼ/∂x."""
+    u: Tensor
+    """Full control u = u* + δu: (N, m)."""
+    K: Tensor
+    """K = ∂u/∂x with x*, u* fixed: (N, m, n)."""
+
+    @property
+    def A(self) -> Tensor:
+        """A = ∂f/∂x + Σⱼ uⱼ ∂bⱼ/∂x: (N, n, n)."""
+        return self.df_dx + torch.einsum("nimk,nm->nik", self.dB_dx, self.u)
+
+    @property
+    def xdot(self) -> Tensor:
+        """ẋ = f(x) + B(x)u: (N, n)."""
+        return self.f + torch.einsum("nij,nj->ni", self.B, self.u)
+
+    def detached(self) -> ClosedLoop:
+        """The same terms cut from the autograd graph (for a frozen model and policy)."""
+        return ClosedLoop(*(t.detach() for t in self))
+
+
+def feedback_jacobian(
+    policy: FeedbackFn, x: Tensor, x_ref: Tensor, u_ref: Tensor, t: Tensor
+) -> Tensor:
+    """K = ∂δu/∂x per sample with x*, u*, t held fixed: (N, m, n)."""
+
+    def single(xi: Tensor, ri: Tensor, ui: Tensor, ti: Tensor) -> Tensor:
+        return policy(*(a.unsqueeze(0) for a in (xi, ri, ui, ti))).squeeze(0)
+
+    return vmap(jacrev(single))(x, x_ref, u_ref, t)
+
+
+def closed_loop(
+    system: ControlAffineSystem,
+    x: Tensor,
+    x_ref: Tensor,
+    u_ref: Tensor,
+    policy: FeedbackFn | None = None,
+    t: Tensor | None = None,
+) -> ClosedLoop:
+    """Evaluate f, B, B⊥, their Jacobians and the controller at x: (N, n).
+
+    ``policy`` None means δu = 0 (open loop, K = 0); t: (N, 1) is the policy's time input
+    (zeros if None). The control is not clipped to U, so the conditions are those of the
+    smooth closed loop.
+    """
+    f = system.f(x)
+    B = system.B(x)
+    df_dx = batched_jacobian(system.f, x)
+    dB_dx = batched_jacobian(system.B, x)
+    if policy is None:
+        u = u_ref
+        K = x.new_zeros(x.shape[0], system.m, system.n)
+    else:
+        t = x.new_zeros(x.shape[0], 1) if t is None else t
+        u = u_ref + policy(x, x_ref, u_ref, t)
+        K = feedback_jacobian(policy, x, x_ref, u_ref, t)
+    return ClosedLoop(f, B, system.B_perp(x), df_dx, dB_dx, u, K)
+
+
+def lie_derivatives(W_fn: MetricFn, x: Tensor, directions: Tensor) -> tuple[Tensor, Tensor]:
+    """W(x) and ∂_v W = Σᵢ vᵢ ∂W/∂xᵢ for each of D direction fields.
+
+    x: (N, n), directions: (D, N, n) → W: (N, n, n), ∂_v W: (D, N, n, n). One JVP per direction
+    (vmapped); each row of the batch is independent, so a JVP of the batched function along a
+    batched tangent gives every sample's directional derivative at once.
+    """
+    W = W_fn(x)
+
+    def along(v: Tensor) -> Tensor:
+        return jvp(W_fn, (x,), (v,))[1]
+
+    return W, vmap(along)(directions)
+
+
+def sym(A: Tensor) -> Tensor:
+    """sym(A) = A + Aᵀ (the paper's definition, no ½)."""
+    return A + A.transpose(-1, -2)
+
+
+class Residuals(NamedTuple):
+    """The CCM matrices at a batch of states."""
+
+    W: Tensor
+    """(N, n, n)."""
+    M: Tensor
+    """M = W⁻¹: (N, n, n)."""
+    C_M: Tensor
+    """Eq. (3): Ṁ + sym(M(A + BK)) + 2λM, (N, n, n); must be ≼ 0."""
+    C_W1: Tensor
+    """Eq. (4): B⊥ᵀ(−∂_f W + sym((∂f/∂x)W) + 2λW)B⊥, (N, n − m, n − m); must be ≺ 0."""
+    C_W2: Tensor
+    """Eq. (5): B⊥ᵀ(∂_{bⱼ}W − sym((∂bⱼ/∂x)W))B⊥, (N, m, n − m, n − m); must vanish."""
+
+
+def ccm_residuals(W_fn: MetricFn, loop: ClosedLoop, x: Tensor, lam: float) -> Residuals:
+    """C_M, C_W1 and C_W2ʲ of the metric ``W_fn`` around ``loop`` at x: (N, n).
+
+    Ṁ = −M (∂_ẋ W) M along the closed-loop ẋ = f + Bu with the full control; by linearity of
+    the JVP, ∂_ẋ W = ∂_f W + Σⱼ uⱼ ∂_{bⱼ}W, so m + 1 JVPs give every Lie derivative.
+    """
+    directions = torch.cat((loop.f.unsqueeze(0), loop.B.permute(2, 0, 1)), dim=0)
+    W, dW = lie_derivatives(W_fn, x, directions)
+    dW_f, dW_b = dW[0], dW[1:]
+    dW_xdot = dW_f + torch.einsum("jnab,nj->nab", dW_b, loop.u)
+    M = metric_inverse(W)
+    M_dot = -M @ dW_xdot @ M
+    C_M = M_dot + sym(M @ (loop.A + loop.B @ loop.K)) + 2 * lam * M
+
+    Bp = loop.B_perp
+    Bp_T = Bp.transpose(-1, -2)
+    C_W1 = Bp_T @ (-dW_f + sym(loop.df_dx @ W) + 2 * lam * W) @ Bp
+    dB_j = loop.dB_dx.permute(2, 0, 1, 3)  # (m, N, n, n): ∂bⱼ/∂x
+    C_W2 = Bp_T.unsqueeze(0) @ (dW_b - sym(dB_j @ W.unsqueeze(0))) @ Bp.unsqueeze(0)
+    return Residuals(W, M, C_M, C_W1, C_W2.transpose(0, 1))

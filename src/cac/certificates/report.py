@@ -1,0 +1,139 @@
+"""How well a metric certifies contraction: the CCM conditions checked on held-out states.
+
+States come from two sets: uniform over X (with a reference point x* = x − e, e ~ U(Xₑ), and
+u* ~ U(0.75·U)), and the states visited by the controller on the test bank. On each, the
+conditions are evaluated under the learned model (what training saw) and under the true model.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from cac.certificates.ccm import FeedbackFn, ccm_residuals, closed_loop
+from cac.certificates.metric import MetricGenerator
+from cac.eval.banks import make_bank
+from cac.eval.controllers import OpenLoop
+from cac.eval.harness import rollout
+from cac.models.policy import GaussianPolicy, PolicyController
+from cac.sim.references import uniform
+from cac.sim.tracking import Observation
+from cac.systems.base import ControlAffineSystem
+
+
+def uniform_states(system: ControlAffineSystem, count: int, seed: int) -> Observation:
+    """x ~ U(X); x* = clip_X(x − e), e ~ U(Xₑ); u* ~ U(0.75·U); t ~ U(0, 1)."""
+    generator = torch.Generator().manual_seed(seed)
+    x = uniform(system.x_min, system.x_max, count, generator)
+    e = uniform(system.xe_min, system.xe_max, count, generator)
+    x_ref = torch.clamp(x - e, system.x_min, system.x_max)
+    clip = system.spec.ref_clip
+    u_ref = uniform(clip * system.u_min, clip * system.u_max, count, generator)
+    t = torch.rand(count, 1, generator=generator)
+    return Observation(x, x_ref, u_ref, t)
+
+
+def trajectory_states(
+    system: ControlAffineSystem, policy: GaussianPolicy | None, count: int, seed: int
+) -> Observation:
+    """States where the controller acted on the test bank (δu = 0 without a policy)."""
+    bank = make_bank(system, "test")
+    controller = OpenLoop(system.m) if policy is None else PolicyController(policy)
+    r = rollout(system, controller, bank)
+    k = torch.arange(r.u.shape[1])
+    acted = k[None, :] < r.steps[:, None]
+    episode, step = acted.nonzero(as_tuple=True)
+    generator = torch.Generator().manual_seed(seed)
+    pick = torch.randperm(episode.shape[0], generator=generator)[:count]
+    episode, step = episode[pick], step[pick]
+    x_ref, u_ref = bank.references.at(bank.ref_index[episode], step)
+    t = (step.float() / bank.references.max_steps)[:, None]
+    return Observation(r.x[episode, step], x_ref, u_ref, t)
+
+
+def _quantiles(values: Tensor) -> dict[str, float]:
+    q = torch.quantile(values.double(), torch.tensor([0.5, 0.95], dtype=torch.float64))
+    return {"median": float(q[0]), "p95": float(q[1])}
+
+
+def condition_stats(
+    model: ControlAffineSystem,
+    cmg: MetricGenerator,
+    states: Observation,
+    policy: FeedbackFn | None,
+    lam: float,
+) -> dict[str, Any]:
+    """Fractions of states where C_M ≺ 0 and C_W1 ≺ 0 hold, their largest eigenvalues and ‖C_W2‖."""
+    x, x_ref, u_ref, t = (field.float() for field in states)
+    loop = closed_loop(model, x, x_ref, u_ref, policy, t).detached()
+    with torch.no_grad():
+        res = ccm_residuals(cmg.W, loop, x, lam)
+
+    def largest(C: Tensor) -> Tensor:
+        return torch.linalg.eigvalsh(0.5 * (C + C.transpose(-1, -2)))[..., -1]
+
+    top_M, top_W1 = largest(res.C_M), largest(res.C_W1)
+    w2 = torch.linalg.matrix_norm(res.C_W2).sum(-1)
+    return {
+        "states": int(x.shape[0]),
+        "C_M_negative_fraction": float((top_M < 0).float().mean()),
+        "C_W1_negative_fraction": float((top_W1 < 0).float().mean()),
+        "C_M_max_eig": _quantiles(top_M),
+        "C_W1_max_eig": _quantiles(top_W1),
+        "C_W2_fro": _quantiles(w2),
+    }
+
+
+def certify(
+    learned: ControlAffineSystem,
+    true: ControlAffineSystem,
+    cmg: MetricGenerator,
+    policy: GaussianPolicy | None = None,
+    lam: float = 0.5,
+    samples: int = 2048,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The certificate report: condition statistics per state set and per model."""
+    if cmg.n != true.n or learned.n != true.n:
+        raise ValueError(
+            f"the metric is for n = {cmg.n}, the dynamics for n = {learned.n}, "
+            f"the system {true.name} has n = {true.n}"
+        )
+    feedback = None if policy is None else policy.mean
+    sets = {
+        "uniform": uniform_states(true, samples, seed),
+        "trajectory": trajectory_states(true, policy, samples, seed + 1),
+    }
+    report: dict[str, Any] = {
+        "system": true.name,
+        "lam": lam,
+        "controller": "open loop (δu = 0)" if policy is None else "policy mean",
+    }
+    for set_name, states in sets.items():
+        report[set_name] = {
+            model_name: condition_stats(model, cmg, states, feedback, lam)
+            for model_name, model in (("learned", learned), ("true", true))
+        }
+    return report
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """The report as a plain-text table."""
+    lines = [
+        f"CCM certificate: {report['system']}, λ = {report['lam']}, controller: "
+        f"{report['controller']}",
+        f"{'states':<11}{'model':<9}{'C_M≺0':>7}{'C_W1≺0':>8}"
+        f"{'λmax C_M med/p95':>22}{'λmax C_W1 med/p95':>22}{'‖C_W2‖ med/p95':>20}",
+    ]
+    for set_name in ("uniform", "trajectory"):
+        for model_name, s in report[set_name].items():
+            m, w1, w2 = s["C_M_max_eig"], s["C_W1_max_eig"], s["C_W2_fro"]
+            lines.append(
+                f"{set_name:<11}{model_name:<9}{s['C_M_negative_fraction']:>7.1%}"
+                f"{s['C_W1_negative_fraction']:>8.1%}"
+                f"{m['median']:>11.3g}/{m['p95']:<10.3g}{w1['median']:>11.3g}/{w1['p95']:<10.3g}"
+                f"{w2['median']:>9.3g}/{w2['p95']:<10.3g}"
+            )
+    return "\n".join(lines)

@@ -1,0 +1,158 @@
+"""Actor and critic networks over the named observation fields (SPEC §5, §8).
+
+Both read (x, x*, u*, t) through an :class:`ObservationEncoder` whose fixed normalisation (the
+system's boxes) is part of the saved network. The actor is a Gaussian over δu with a
+state-independent log-std (paper Table 2); its mean is the deterministic controller used in
+evaluation and in the CCM conditions (K = ∂δu/∂x).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from cac.io import atomic_write
+from cac.models.mlp import mlp
+from cac.sim.tracking import Observation
+from cac.systems import make_system
+from cac.systems.base import ControlAffineSystem, wrapped_difference
+
+
+class ObservationEncoder(nn.Module):
+    """(x, x*, u*, t) → features [x̃, x̃*, ẽ, ũ*, t] of size 3n + m + 1.
+
+    x̃ and x̃* are scaled by the box X, the tracking error e = x − x* (angles wrapped) by Xₑ, and
+    u* by U, so that every feature is of order one.
+    """
+
+    def __init__(self, system: ControlAffineSystem) -> None:
+        super().__init__()
+        half_xe = ((system.xe_max - system.xe_min) / 2).float()
+        self.register_buffer("x_center", ((system.x_max + system.x_min) / 2).float())
+        self.register_buffer("x_scale", ((system.x_max - system.x_min) / 2).float())
+        self.register_buffer("e_scale", torch.where(half_xe > 0, half_xe, self.x_scale))
+        self.register_buffer("u_center", ((system.u_max + system.u_min) / 2).float())
+        self.register_buffer("u_scale", ((system.u_max - system.u_min) / 2).float())
+        self.register_buffer("wrapped", system.wrapped_mask.clone())
+        self.features = 3 * system.n + system.m + 1
+
+    def forward(self, x: Tensor, x_ref: Tensor, u_ref: Tensor, t: Tensor) -> Tensor:
+        e = wrapped_difference(x, x_ref, self.wrapped) if self.wrapped.any() else x - x_ref
+        return torch.cat(
+            (
+                (x - self.x_center) / self.x_scale,
+                (x_ref - self.x_center) / self.x_scale,
+                e / self.e_scale,
+                (u_ref - self.u_center) / self.u_scale,
+                t,
+            ),
+            dim=-1,
+        )
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Shape of an actor, saved with its weights."""
+
+    system: str
+    hidden: tuple[int, ...] = (64, 64)
+    init_std: float = 0.3
+    """Initial std of δu as a fraction of U's half-width."""
+
+    def __post_init__(self) -> None:
+        if not self.init_std > 0:
+            raise ValueError(f"init_std must be positive, got {self.init_std}")
+        if not self.hidden or min(self.hidden) < 1:
+            raise ValueError(f"hidden must list positive layer sizes, got {self.hidden}")
+
+
+class GaussianPolicy(nn.Module):
+    """π(δu | x, x*, u*, t) = N(μ(·), diag σ²), μ: (64, 64) Tanh, log σ a free parameter."""
+
+    def __init__(self, config: PolicyConfig, system: ControlAffineSystem | None = None) -> None:
+        super().__init__()
+        system = make_system(config.system) if system is None else system
+        self.config = config
+        self.m = system.m
+        self.encoder = ObservationEncoder(system)
+        self.net = mlp(self.encoder.features, config.hidden, system.m)
+        # A small last layer starts the policy near δu = 0, the open-loop reference.
+        nn.init.orthogonal_(self.net[-1].weight, gain=0.01)
+        nn.init.zeros_(self.net[-1].bias)
+        self.log_std = nn.Parameter(torch.full((system.m,), math.log(config.init_std)))
+
+    def mean(self, x: Tensor, x_ref: Tensor, u_ref: Tensor, t: Tensor) -> Tensor:
+        """Deterministic δu = μ(x, x*, u*, t): (N, m)."""
+        return self.encoder.u_scale * self.net(self.encoder(x, x_ref, u_ref, t))
+
+    def std(self) -> Tensor:
+        """σ of δu: (m,)."""
+        return self.encoder.u_scale * self.log_std.exp()
+
+    def distribution(self, obs: Observation) -> torch.distributions.Normal:
+        return torch.distributions.Normal(self.mean(*obs), self.std())
+
+    def forward(self, obs: Observation) -> Tensor:
+        """The deterministic controller: the :class:`~cac.eval.controllers.Controller` call."""
+        return self.mean(*obs)
+
+
+class Critic(nn.Module):
+    """V(x, x*, u*, t): (128, 128) Tanh → (N,)."""
+
+    def __init__(self, system: ControlAffineSystem, hidden: Sequence[int] = (128, 128)) -> None:
+        super().__init__()
+        self.encoder = ObservationEncoder(system)
+        self.net = mlp(self.encoder.features, hidden, 1)
+
+    def forward(self, obs: Observation) -> Tensor:
+        return self.net(self.encoder(*obs)).squeeze(-1)
+
+
+class PolicyController:
+    """A trained actor as an evaluation :class:`~cac.eval.controllers.Controller` (mean action)."""
+
+    def __init__(self, policy: GaussianPolicy) -> None:
+        self.policy = policy.eval()
+
+    def __call__(self, obs: Observation) -> Tensor:
+        with torch.no_grad():
+            return self.policy.mean(*(f.float() for f in obs)).to(obs.x.dtype)
+
+
+def save_policy(
+    path: str | Path, policy: GaussianPolicy, extra: dict[str, Any] | None = None
+) -> None:
+    """Write the actor's config and weights to ``path`` atomically (loadable with weights_only)."""
+    config = asdict(policy.config)
+    config["hidden"] = list(config["hidden"])
+    payload = {"kind": "cac-policy", "config": config, "state_dict": policy.state_dict()}
+    payload["extra"] = extra or {}
+    atomic_write(Path(path), lambda p: torch.save(payload, p))
+
+
+def load_policy(path: str | Path) -> GaussianPolicy:
+    """The actor saved by :func:`save_policy`, with clear errors for a missing or foreign file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no policy checkpoint at {path}")
+    try:
+        payload = torch.load(path, weights_only=True)
+    except Exception as e:
+        raise ValueError(f"{path}: not a readable checkpoint ({e})") from None
+    if not isinstance(payload, dict) or payload.get("kind") != "cac-policy":
+        raise ValueError(f"{path}: not a cac policy checkpoint")
+    raw = dict(payload["config"])
+    raw["hidden"] = tuple(raw["hidden"])
+    try:
+        policy = GaussianPolicy(PolicyConfig(**raw))
+        policy.load_state_dict(payload["state_dict"])
+    except (TypeError, ValueError, RuntimeError) as e:
+        raise ValueError(f"{path}: weights do not match the saved config ({e})") from None
+    return policy.eval()

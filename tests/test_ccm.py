@@ -1,0 +1,264 @@
+import math
+
+import pytest
+import torch
+
+from cac.certificates.ccm import ClosedLoop, ccm_residuals, closed_loop, lie_derivatives, sym
+from cac.certificates.losses import CCMLossConfig, ccm_loss, l_pd
+from cac.certificates.metric import (
+    MetricGenerator,
+    load_metric,
+    metric_inverse,
+    save_metric,
+)
+from cac.models.dynamics import DynamicsModel, LearnedSystem
+from cac.systems import make_system
+from tests.conftest import random_states
+from tests.linear import Linear
+
+LAM = 0.5
+
+
+def _cmg(system, seed=0, **options):
+    torch.manual_seed(seed)
+    return MetricGenerator.for_system(system, **options).double()
+
+
+def _reference(system, x, generator):
+    x_ref = x + 0.1 * torch.randn(x.shape, generator=generator, dtype=x.dtype)
+    u_ref = system.u_base.to(x) + 0.1 * torch.randn(
+        x.shape[0], system.m, generator=generator, dtype=x.dtype
+    )
+    return x_ref, u_ref
+
+
+def test_constant_metric_on_a_linear_system_matches_the_closed_form():
+    system = Linear()
+    W0 = torch.tensor([[2.0, 0.3], [0.3, 1.0]], dtype=torch.float64)
+    K0 = torch.tensor([[1.5, 0.7]], dtype=torch.float64)
+    x = torch.tensor([[0.3, -0.2], [1.0, 2.0], [-0.4, 0.1]], dtype=torch.float64)
+    x_ref = torch.zeros_like(x)
+    u_ref = torch.tensor([[0.2], [-0.1], [0.0]], dtype=torch.float64)
+
+    def policy(x_, x_ref_, u_ref_, t_):
+        return -(x_ - x_ref_) @ K0.T
+
+    loop = closed_loop(system, x, x_ref, u_ref, policy)
+    torch.testing.assert_close(loop.K, -K0.expand(3, 1, 2))
+    res = ccm_residuals(lambda x_: W0.expand(x_.shape[0], 2, 2), loop, x, LAM)
+
+    A, B = Linear.A, Linear.constant_B
+    M = torch.linalg.inv(W0)
+    expected_C_M = sym(M @ (A - B @ K0)) + 2 * LAM * M
+    torch.testing.assert_close(res.C_M, expected_C_M.expand(3, 2, 2))
+    B_perp = torch.tensor([[1.0], [0.0]], dtype=torch.float64)
+    expected_C_W1 = B_perp.T @ (sym(A @ W0) + 2 * LAM * W0) @ B_perp
+    # B⊥ is defined up to sign; C_W1 is quadratic in it.
+    torch.testing.assert_close(res.C_W1, expected_C_W1.expand(3, 1, 1))
+    torch.testing.assert_close(res.C_W2, torch.zeros(3, 1, 1, 1, dtype=torch.float64))
+
+
+def test_jvp_lie_derivative_matches_finite_differences(system):
+    generator = torch.Generator().manual_seed(1)
+    x = random_states(system, 6, generator)
+    v = torch.randn(x.shape, generator=generator, dtype=x.dtype)
+    cmg = _cmg(system)
+    with torch.no_grad():
+        W, dW = lie_derivatives(cmg.W, x, v.unsqueeze(0))
+        h = 1e-6
+        fd = (cmg.W(x + h * v) - cmg.W(x - h * v)) / (2 * h)
+    torch.testing.assert_close(W, cmg.W(x).detach())
+    torch.testing.assert_close(dW[0], fd, rtol=1e-5, atol=1e-6)
+
+
+def test_M_dot_matches_finite_differences_along_the_flow():
+    car = make_system("car")
+    generator = torch.Generator().manual_seed(2)
+    x = random_states(car, 5, generator)
+    x_ref, u_ref = _reference(car, x, generator)
+    cmg = _cmg(car)
+    loop = closed_loop(car, x, x_ref, u_ref, lambda a, b, c, t: -0.3 * (a - b)[:, 2:])
+    with torch.no_grad():
+        res = ccm_residuals(cmg.W, loop, x, LAM)
+        h = 1e-6
+        xdot = loop.xdot
+        M_dot_fd = (cmg.M(x + h * xdot) - cmg.M(x - h * xdot)) / (2 * h)
+    A_cl = loop.A + loop.B @ loop.K
+    M_dot = res.C_M - sym(res.M @ A_cl) - 2 * LAM * res.M
+    torch.testing.assert_close(M_dot, M_dot_fd, rtol=1e-4, atol=1e-6)
+
+
+def test_full_control_enters_the_flow_of_M():
+    """Ṁ is taken along ẋ = f + B(u* + δu): changing u* changes C_M through Ṁ."""
+    car = make_system("car")
+    generator = torch.Generator().manual_seed(3)
+    x = random_states(car, 4, generator)
+    cmg = _cmg(car)
+    base = closed_loop(car, x, x, torch.zeros(4, 2, dtype=x.dtype))
+    pushed = base._replace(u=base.u + 1.0)
+    with torch.no_grad():
+        a, b = ccm_residuals(cmg.W, base, x, LAM), ccm_residuals(cmg.W, pushed, x, LAM)
+    # For the car A does not depend on u (constant B), so only Ṁ can differ.
+    assert not torch.allclose(a.C_M, b.C_M)
+    torch.testing.assert_close(a.C_W1, b.C_W1)
+
+
+def test_metric_derivative_is_not_zero_and_changes_C_W1():
+    """Regression for fault §12.1: ∂W/∂x was identically zero in the authors' code."""
+    pvtol = make_system("pvtol")
+    generator = torch.Generator().manual_seed(4)
+    x = random_states(pvtol, 8, generator)
+    cmg = _cmg(pvtol)
+    loop = closed_loop(pvtol, x, x, pvtol.u_base.to(x).expand(8, 2)).detached()
+    with torch.no_grad():
+        _, dW = lie_derivatives(cmg.W, x, loop.f.unsqueeze(0))
+        assert dW.abs().max() > 1e-3
+        before = ccm_residuals(cmg.W, loop, x, LAM).C_W1
+        cmg.body[0].weight.mul_(1.5)
+        after = ccm_residuals(cmg.W, loop, x, LAM).C_W1
+    assert (before - after).abs().max() > 1e-4
+
+
+def test_constant_metric_has_zero_lie_derivative():
+    car = make_system("car")
+    x = random_states(car, 3, torch.Generator().manual_seed(5))
+    W0 = 2.0 * torch.eye(4, dtype=x.dtype)
+    _, dW = lie_derivatives(lambda x_: W0.expand(x_.shape[0], 4, 4), x, torch.ones(2, 3, 4))
+    assert dW.shape == (2, 3, 4, 4) and torch.count_nonzero(dW) == 0
+
+
+def test_learned_B_perp_is_an_orthonormal_null_space_basis():
+    pvtol = make_system("pvtol")
+    torch.manual_seed(0)
+    learned = LearnedSystem(pvtol.spec, DynamicsModel(6, 2, (16,)).double())
+    x = random_states(pvtol, 16, torch.Generator().manual_seed(6))
+    with torch.no_grad():
+        B, Bp = learned.B(x), learned.B_perp(x)
+    assert Bp.shape == (16, 6, 4)
+    torch.testing.assert_close(Bp.transpose(-1, -2) @ B, torch.zeros(16, 4, 2, dtype=x.dtype))
+    torch.testing.assert_close(
+        Bp.transpose(-1, -2) @ Bp, torch.eye(4, dtype=x.dtype).expand(16, 4, 4)
+    )
+
+
+def test_constant_B_perp_spans_the_unactuated_coordinates():
+    car = make_system("car")
+    Bp = car.B_perp(torch.zeros(2, 4, dtype=torch.float64))
+    projector = Bp @ Bp.transpose(-1, -2)
+    expected = torch.diag(torch.tensor([1.0, 1.0, 0.0, 0.0], dtype=torch.float64))
+    torch.testing.assert_close(projector, expected.expand(2, 4, 4))
+
+
+def test_cmg_metric_is_bounded_below_and_M_inverts_it():
+    car = make_system("car")
+    cmg = _cmg(car)
+    x = random_states(car, 32, torch.Generator().manual_seed(7))
+    with torch.no_grad():
+        W, M = cmg.W(x), cmg.M(x)
+    assert torch.linalg.eigvalsh(W).min() >= 0.1 - 1e-9
+    torch.testing.assert_close(M @ W, torch.eye(4, dtype=x.dtype).expand(32, 4, 4))
+    torch.testing.assert_close(metric_inverse(W), torch.linalg.inv(W))
+
+
+def test_cmg_entropy_matches_the_gaussian_closed_form():
+    car = make_system("car")
+    cmg = _cmg(car, init_log_std=-1.0)
+    x = random_states(car, 4, torch.Generator().manual_seed(8))
+    expected = 16 * (-1.0 + 0.5 * (1 + math.log(2 * math.pi)))
+    torch.testing.assert_close(cmg.entropy(x), torch.full((4,), expected, dtype=x.dtype))
+    deterministic = _cmg(car, stochastic=False)
+    assert torch.count_nonzero(deterministic.entropy(x)) == 0
+    assert deterministic.sampler(x) == deterministic.W
+
+
+def test_cmg_samples_are_reproducible_and_centred():
+    car = make_system("car")
+    cmg = _cmg(car)
+    x = random_states(car, 3, torch.Generator().manual_seed(9)).repeat(2000, 1)
+    with torch.no_grad():
+        a = cmg.sampler(x, torch.Generator().manual_seed(0))(x)
+        b = cmg.sampler(x, torch.Generator().manual_seed(0))(x)
+        W_hat_mean, log_std = cmg.distribution(x)
+    torch.testing.assert_close(a, b)
+    # E[ŴᵀŴ] = μᵀμ + diag(Σᵢ σᵢⱼ²): the sample mean of W approaches it.
+    expected = cmg.W_from(W_hat_mean) + torch.diag_embed((log_std.exp() ** 2).sum(-2))
+    err = (a.reshape(2000, 3, 4, 4).mean(0) - expected[:3]).abs().max()
+    assert err < 0.02
+
+
+def test_metric_checkpoint_round_trip_and_errors(tmp_path):
+    car = make_system("car")
+    cmg = MetricGenerator.for_system(car)
+    save_metric(tmp_path / "metric.pt", cmg)
+    loaded = load_metric(tmp_path / "metric.pt")
+    x = random_states(car, 5, torch.Generator().manual_seed(10), dtype=torch.float32)
+    torch.testing.assert_close(loaded.W(x), cmg.W(x))
+    with pytest.raises(FileNotFoundError, match="no metric checkpoint"):
+        load_metric(tmp_path / "missing.pt")
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a readable checkpoint"):
+        load_metric(tmp_path / "bad.pt")
+    torch.save({"weights": torch.zeros(2)}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a cac metric checkpoint"):
+        load_metric(tmp_path / "other.pt")
+
+
+def test_l_pd_forms():
+    A = torch.diag(torch.tensor([-1.0, 2.0], dtype=torch.float64)).unsqueeze(0)
+    assert float(l_pd(A, "eigen")) == pytest.approx(1.0)
+    assert float(l_pd(torch.eye(2, dtype=torch.float64).unsqueeze(0), "eigen")) == 0.0
+    generator = torch.Generator().manual_seed(0)
+    assert float(l_pd(torch.eye(3).unsqueeze(0), "random", 64, generator)) == 0.0
+    # E[relu(−zᵀAz)] for A = diag(−1, 2), z ~ U(−1, 1)²: positive, and zero for A ≽ 0.
+    assert float(l_pd(A, "random", 4096, generator)) > 0.05
+
+
+@pytest.mark.parametrize("name", ["car", "pvtol"])
+def test_loss_gradients_reach_the_cmg_through_every_term(name):
+    system = make_system(name)
+    generator = torch.Generator().manual_seed(11)
+    x = random_states(system, 16, generator)
+    x_ref, u_ref = _reference(system, x, generator)
+    cmg = _cmg(system)
+    loop = closed_loop(system, x, x_ref, u_ref).detached()
+    # A large margin and a small upper bound make every hinge active.
+    config = CCMLossConfig(margin=50.0, w_ub=0.05, pd_form="eigen")
+    loss = ccm_loss(
+        cmg.sampler(x, generator),
+        loop,
+        x,
+        system.state_error(x, x_ref),
+        config,
+        entropy=cmg.entropy(x),
+        M_reward=cmg.M(x).detach(),
+    )
+    params = [p for p in cmg.parameters() if p.requires_grad]
+    for term, value in loss.parts.items():
+        grads = torch.autograd.grad(value, params, retain_graph=True, allow_unused=True)
+        total = sum(float(g.abs().sum()) for g in grads if g is not None)
+        assert total > 0, f"no gradient reaches the CMG through {term}"
+    loss.total.backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in params)
+
+
+def test_lie_derivative_term_carries_gradient():
+    """The ∂_ẋW part of C_M is differentiated too (not silently detached)."""
+    car = make_system("car")
+    generator = torch.Generator().manual_seed(12)
+    x = random_states(car, 8, generator)
+    cmg = _cmg(car)
+    loop = closed_loop(car, x, x, torch.ones(8, 2, dtype=x.dtype)).detached()
+    W_fn = cmg.W
+    _, dW = lie_derivatives(W_fn, x, loop.xdot.unsqueeze(0))
+    grads = torch.autograd.grad(dW.square().sum(), list(cmg.parameters()), allow_unused=True)
+    assert sum(float(g.abs().sum()) for g in grads if g is not None) > 0
+
+
+def test_closed_loop_without_policy_is_open_loop():
+    car = make_system("car")
+    x = random_states(car, 3, torch.Generator().manual_seed(13))
+    loop = closed_loop(car, x, x, torch.ones(3, 2, dtype=x.dtype))
+    assert isinstance(loop, ClosedLoop)
+    assert torch.count_nonzero(loop.K) == 0
+    torch.testing.assert_close(loop.xdot, car.xdot(x, loop.u))
+    torch.testing.assert_close(loop.df_dx[:, 0, 2], -x[:, 3] * torch.sin(x[:, 2]))

@@ -53,20 +53,17 @@ def cmd_systems(args: argparse.Namespace) -> int:
 def cmd_simulate(args: argparse.Namespace) -> int:
     from cac.eval.banks import make_bank
     from cac.eval.controllers import make_controller
-    from cac.eval.harness import bank_env, evaluate
+    from cac.eval.harness import bank_env, evaluate, save_evaluation
     from cac.eval.plots import plot_tracking
     from cac.eval.timing import inference_time_ms
-    from cac.io import atomic_write, write_json
+    from cac.io import write_json
     from cac.systems import make_system
 
     system = make_system(args.system)
     controller = make_controller(args.controller, system)
     bank = make_bank(system, args.bank)
     result = evaluate(system, controller, bank, progress=not args.json)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write(out / "episodes.csv", lambda p: result.episodes.to_csv(p, index=False))
-    atomic_write(out / "steps.csv", lambda p: result.steps.to_csv(p, index=False))
+    out = save_evaluation(args.out, result)
     plot_tracking(system, result, out / "tracking.png", f"{system.name}: {args.controller}")
     _, first_obs = bank_env(system, bank)
     summary = {
@@ -171,6 +168,72 @@ def cmd_certify(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parse_overrides(pairs: Sequence[str]) -> dict[str, object]:
+    overrides: dict[str, object] = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set takes key=value, got {pair!r}")
+        try:
+            overrides[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            overrides[key] = raw
+    return overrides
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from cac.algos.presets import preset_config
+    from cac.algos.train import Trainer
+
+    config = preset_config(
+        args.algo, args.system, args.preset, args.seed, **_parse_overrides(args.set)
+    )
+    trainer = Trainer(
+        config, args.out, resume=args.resume, progress=not args.json, log=_log(args.json)
+    )
+    summary = trainer.train()
+    summary["out"] = str(args.out)
+    if args.json:
+        _print_json(summary)
+    else:
+        print(_summary_line(summary))
+        print(
+            f"{summary['env_steps']} env-steps in {summary['wall_seconds']:.0f} s "
+            f"({summary['env_steps_per_s']:.3g} steps/s); run directory {args.out}"
+        )
+    return 0
+
+
+def _log(quiet: bool):
+    def log(message: str) -> None:
+        if not quiet:
+            print(message, file=sys.stderr)
+
+    return log
+
+
+def _summary_line(summary: dict[str, object]) -> str:
+    ci = summary["mauc_ci95"]
+    ci_text = f" ± {ci:.3f}" if ci is not None else ""
+    return (
+        f"{summary['system']} / {summary['algo']} (seed {summary['seed']}) on the "
+        f"{summary['bank']} bank: MAUC {summary['mauc_mean']:.3f}{ci_text} (95% CI over "
+        f"{summary['episodes']} episodes), {summary['inference_ms']:.3f} ms per step"
+    )
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from cac.algos.train import evaluate_run
+
+    summary = evaluate_run(args.run, args.bank)
+    summary["run"] = str(args.run)
+    if args.json:
+        _print_json(summary)
+    else:
+        print(_summary_line(summary))
+    return 0
+
+
 def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -234,6 +297,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="also write the report as JSON to this file")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_certify)
+
+    from cac.algos.config import ALGOS
+    from cac.algos.presets import PRESETS
+
+    p = sub.add_parser("train", help="train PPO or CAC; resumable run directory")
+    p.add_argument("--system", required=True)
+    p.add_argument("--algo", choices=ALGOS, default="cac")
+    p.add_argument("--preset", choices=PRESETS, default="quick")
+    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config field, e.g. --set ppo.num_envs=128 (repeatable)",
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("eval", help="evaluate a run's best policy on a bank")
+    p.add_argument("run", help="run directory written by cac train")
+    p.add_argument("--bank", choices=SPLITS, default="test")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_eval)
     return parser
 
 

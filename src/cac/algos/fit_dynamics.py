@@ -76,6 +76,8 @@ class StepOnlySimulator:
         self.num_envs = num_envs
         self.u_half_width = (system.u_max - system.u_min) / 2
         self.x_min, self.x_max = system.x_min, system.x_max
+        self.steps_taken = 0
+        """Simulated env-steps so far (they count toward a training budget)."""
 
     def reset(self, seed: int) -> Tensor:
         """Start new episodes; returns the states x: (N, n)."""
@@ -89,6 +91,7 @@ class StepOnlySimulator:
         """
         x = self._env.observation().x
         out = self._env.step(delta_u)
+        self.steps_taken += self.num_envs
         x_next = out.final_obs.x
         inside = (x_next > self.x_min) & (x_next < self.x_max) | self._geometry.wrapped_mask
         valid = ~out.terminated & inside.all(dim=-1)

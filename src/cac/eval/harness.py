@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import pandas as pd
 import torch
@@ -12,6 +13,7 @@ from tqdm.auto import tqdm
 from cac.eval.banks import EvalBank
 from cac.eval.controllers import Controller
 from cac.eval.metrics import mauc, mean_ci95, normalised_error
+from cac.io import atomic_write
 from cac.sim.tracking import Observation, TrackingEnv
 from cac.systems.base import ControlAffineSystem
 
@@ -127,6 +129,15 @@ def evaluate(
         }
     )
     return Evaluation(episodes, _step_table(system, r, norm_err), r)
+
+
+def save_evaluation(out: str | Path, result: Evaluation) -> Path:
+    """Write ``episodes.csv`` and ``steps.csv`` of ``result`` to ``out`` atomically."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write(out / "episodes.csv", lambda p: result.episodes.to_csv(p, index=False))
+    atomic_write(out / "steps.csv", lambda p: result.steps.to_csv(p, index=False))
+    return out
 
 
 def _step_table(system: ControlAffineSystem, r: Rollout, norm_err: Tensor) -> pd.DataFrame:

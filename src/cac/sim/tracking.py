@@ -233,6 +233,34 @@ class TrackingEnv:
             raise ValueError(f"reference index out of range [0, {self.bank.size})")
         return self._begin(self._episode_starts(ref, x_err))
 
+    def state_dict(self) -> dict[str, object]:
+        """Everything needed to continue exactly where the environment is (for resuming runs)."""
+        if self.state is None:
+            raise RuntimeError("call reset() before saving the environment")
+        return {
+            "generator": self.generator.get_state(),
+            "bank": {"x": self.bank.x, "u": self.bank.u, "length": self.bank.length},
+            "state": list(self.state),
+            "obs": list(self._obs),
+            "starts": None if self._starts is None else list(self._starts),
+            "next_start": self._next_start,
+        }
+
+    def load_state_dict(self, state: dict[str, object]) -> None:
+        """Restore a :meth:`state_dict` of an environment of the same system and size."""
+        sim = SimState(*state["state"])
+        if sim.x.shape != (self.num_envs, self.system.n):
+            raise ValueError(
+                f"saved environment has states {tuple(sim.x.shape)}, "
+                f"expected ({self.num_envs}, {self.system.n})"
+            )
+        self.generator.set_state(state["generator"])
+        self.bank = ReferenceBank(**state["bank"])
+        self.state, self._obs = sim, Observation(*state["obs"])
+        starts = state["starts"]
+        self._starts = None if starts is None else _Starts(*starts)
+        self._next_start = int(state["next_start"])
+
     def observation(self) -> Observation:
         """The current observation."""
         if self._obs is None:

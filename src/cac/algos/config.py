@@ -1,0 +1,164 @@
+"""Run configurations of ``cac train``: validated dataclasses that round-trip through JSON."""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+from cac.algos.fit_dynamics import DynamicsConfig
+from cac.certificates.losses import CCMLossConfig
+from cac.rl.ppo import PPOConfig
+from cac.sim.tracking import check_seed
+from cac.systems import available_systems
+
+ALGOS = ("cac", "ppo")
+
+
+@dataclass(frozen=True)
+class CACConfig:
+    """What CAC adds to PPO (Algorithm 1)."""
+
+    ccm: CCMLossConfig = field(default_factory=CCMLossConfig)
+    dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
+    """The model pre-training; its simulated steps count toward the run's budget. Its system
+    and seed are always those of the run."""
+    cmg_lr: float = 1e-3
+    cmg_batch: int = 1024
+    """States drawn from the latest rollout for one CMG gradient step."""
+    ppo_updates_per_cmg: int = 3
+    """Freeze-and-learn n: one CMG phase, then n PPO updates with the CMG frozen."""
+    cmg_steps: int = 1
+    """CMG gradient steps per CMG phase."""
+    cmg_warmup_steps: int = 0
+    """Extra CMG gradient steps in the first phase, before the first policy update."""
+    cmg_entropy: bool = True
+    """The reward-conditioned CMG entropy term; False is the paper's ablation."""
+
+    def __post_init__(self) -> None:
+        if not self.cmg_lr > 0:
+            raise ValueError(f"cac.cmg_lr must be positive, got {self.cmg_lr}")
+        for name in ("cmg_batch", "ppo_updates_per_cmg", "cmg_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"cac.{name} must be at least 1, got {getattr(self, name)}")
+        if self.cmg_warmup_steps < 0:
+            raise ValueError(f"cac.cmg_warmup_steps must be >= 0, got {self.cmg_warmup_steps}")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run: algorithm, system, seed, budget and every hyper-parameter."""
+
+    system: str = "car"
+    algo: str = "cac"
+    preset: str = "custom"
+    seed: int = 0
+    total_steps: int = 2_000_000
+    """Budget of simulated env-steps, everything included (rollouts, dynamics data)."""
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    cac: CACConfig = field(default_factory=CACConfig)
+    """Used by ``algo = "cac"`` only."""
+    eval_every: int = 5
+    """PPO updates between validation-bank evaluations (checkpoint selection)."""
+    checkpoint_every: int = 5
+    """PPO updates between resumable checkpoints."""
+    threads: int = 1
+    """torch intra-op threads."""
+
+    def __post_init__(self) -> None:
+        if self.system not in available_systems():
+            raise ValueError(
+                f"unknown system {self.system!r}; choose one of: {', '.join(available_systems())}"
+            )
+        if self.algo not in ALGOS:
+            raise ValueError(f"unknown algo {self.algo!r}; choose one of: {', '.join(ALGOS)}")
+        check_seed(self.seed, "seed")
+        for name in ("total_steps", "eval_every", "checkpoint_every", "threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        # The model is always fitted on the run's own system, from the run's seed.
+        dynamics = dataclasses.replace(self.cac.dynamics, system=self.system, seed=self.seed)
+        object.__setattr__(self, "cac", dataclasses.replace(self.cac, dynamics=dynamics))
+
+    @property
+    def steps_per_update(self) -> int:
+        return self.ppo.num_envs * self.ppo.rollout_steps
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    """A JSON-ready dict of a (nested) config dataclass; tuples become lists."""
+    return json_ready(dataclasses.asdict(config))
+
+
+def json_ready(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_ready(v) for v in value]
+    return value
+
+
+def from_dict(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
+    """Build the dataclass ``cls`` from ``data``; unknown or ill-typed fields are named."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{prefix.rstrip('.') or 'config'} must be a mapping")
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"unknown config field {prefix}{unknown[0]}")
+    values = {}
+    for name, raw in data.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            values[name] = from_dict(hint, raw, f"{prefix}{name}.")
+        else:
+            values[name] = _coerce(hint, raw, f"{prefix}{name}")
+    try:
+        return cls(**values)
+    except ValueError as e:
+        message = str(e)
+        raise ValueError(message if message.startswith(prefix) else prefix + message) from None
+
+
+def _coerce(hint: Any, raw: Any, name: str) -> Any:
+    origin = typing.get_origin(hint)
+    if origin is tuple:
+        if not isinstance(raw, (list, tuple)):
+            raise ValueError(f"config field {name} must be a list")
+        return tuple(raw)
+    if origin in (typing.Union, types.UnionType) or origin is typing.Literal:
+        return raw
+    if hint is bool:
+        if not isinstance(raw, bool):
+            raise ValueError(f"config field {name} must be true or false, got {raw!r}")
+        return raw
+    if hint is int:
+        if isinstance(raw, bool) or not isinstance(raw, int):
+            raise ValueError(f"config field {name} must be an integer, got {raw!r}")
+        return raw
+    if hint is float:
+        if isinstance(raw, bool) or not isinstance(raw, (int, float)):
+            raise ValueError(f"config field {name} must be a number, got {raw!r}")
+        return float(raw)
+    if hint is str and not isinstance(raw, str):
+        raise ValueError(f"config field {name} must be a string, got {raw!r}")
+    return raw
+
+
+def replace(config: Any, overrides: dict[str, Any]) -> Any:
+    """``config`` with dotted-path overrides, e.g. ``{"ppo.num_envs": 64}``, validated."""
+    data = to_dict(config)
+    for path, value in overrides.items():
+        node = data
+        *parents, leaf = path.split(".")
+        for p in parents:
+            if not isinstance(node.get(p), dict):
+                raise ValueError(f"unknown config field {path}")
+            node = node[p]
+        if leaf not in node:
+            raise ValueError(f"unknown config field {path}")
+        node[leaf] = value
+    return from_dict(type(config), data)

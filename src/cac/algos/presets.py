@@ -1,0 +1,89 @@
+"""Named presets per (algorithm, system): ``smoke``, ``quick`` and ``paper`` (SPEC §8).
+
+PPO and CAC get the same budget of simulated env-steps in the same preset; CAC spends part of
+it on the transitions its dynamics model is fitted to.
+
+- ``smoke``: seconds; used by the tests and CI. Numbers mean nothing.
+- ``quick``: a few minutes per run on a 2-core machine: 256 environments × 64 steps per update
+  (one update sees 16 384 transitions, minibatches of 4096), the paper's other PPO numbers.
+- ``paper``: the paper's Table 2 with its update batch of 4 environments × 256 steps
+  (minibatches of 256) and the budgets of the authors' code (SPEC §11): 15M steps (Car, PVTOL;
+  TurtleBot, for which no budget is published), 31M (NeuralLander), 93M (Quadrotor).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from cac.algos.config import ALGOS, TrainConfig, replace
+from cac.systems import available_systems
+
+PRESETS = ("smoke", "quick", "paper")
+
+_QUICK_STEPS = {
+    "car": 2_000_000,
+    "pvtol": 3_000_000,
+    "neurallander": 3_000_000,
+    "quadrotor": 3_000_000,
+    "turtlebot": 2_000_000,
+}
+_PAPER_STEPS = {
+    "car": 15_000_000,
+    "pvtol": 15_000_000,
+    "neurallander": 31_000_000,
+    "quadrotor": 93_000_000,
+    "turtlebot": 15_000_000,
+}
+
+
+def _overrides(name: str, system: str) -> dict[str, Any]:
+    if name == "smoke":
+        return {
+            "total_steps": 3_000,
+            "ppo.num_envs": 16,
+            "ppo.rollout_steps": 16,
+            "ppo.minibatch_size": 128,
+            "ppo.epochs": 2,
+            "eval_every": 2,
+            "checkpoint_every": 1,
+            "cac.cmg_batch": 64,
+            "cac.dynamics.steps": 5,
+            "cac.dynamics.num_envs": 64,
+            "cac.dynamics.train_transitions": 500,
+            "cac.dynamics.heldout_transitions": 100,
+            "cac.dynamics.hidden": [32, 32],
+        }
+    if name == "quick":
+        return {
+            "total_steps": _QUICK_STEPS[system],
+            "eval_every": 5,
+            "checkpoint_every": 5,
+            "cac.dynamics.steps": 1500,
+            "cac.dynamics.train_transitions": 100_000,
+            "cac.dynamics.heldout_transitions": 10_000,
+        }
+    return {
+        "total_steps": _PAPER_STEPS[system],
+        "ppo.num_envs": 4,
+        "ppo.rollout_steps": 256,
+        "ppo.minibatch_size": 256,
+        "eval_every": 50,
+        "checkpoint_every": 50,
+    }
+
+
+def preset_config(
+    algo: str, system: str, name: str, seed: int = 0, **overrides: Any
+) -> TrainConfig:
+    """The ``name`` preset of ``algo`` on ``system`` with ``seed``, plus dotted ``overrides``."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of: {', '.join(PRESETS)}")
+    if algo not in ALGOS:
+        raise ValueError(f"unknown algo {algo!r}; choose one of: {', '.join(ALGOS)}")
+    if system not in available_systems():
+        raise ValueError(
+            f"unknown system {system!r}; choose one of: {', '.join(available_systems())}"
+        )
+    base = TrainConfig(system=system, algo=algo, preset=name, seed=seed)
+    values = {**_overrides(name, system), **overrides}
+    return replace(base, values)

@@ -1,0 +1,1 @@
+"""The one PPO core shared by the PPO baseline and CAC (SPEC §8)."""

@@ -1,0 +1,133 @@
+import json
+
+import pandas as pd
+import pytest
+import torch
+
+from cac.algos.config import TrainConfig, from_dict, replace, to_dict
+from cac.algos.presets import preset_config
+from cac.algos.train import Trainer, evaluate_run, load_checkpoint
+from cac.cli import main
+
+TIMING = ["wall_seconds"]
+
+
+def _train(tmp_path, name, algo="cac", seed=1, **overrides):
+    config = preset_config(algo, "car", "smoke", seed=seed, **overrides)
+    return Trainer(config, tmp_path / name, progress=False, log=lambda m: None)
+
+
+def _metrics(run_dir):
+    return pd.read_csv(run_dir / "metrics.csv").drop(columns=TIMING)
+
+
+@pytest.mark.parametrize("algo", ["cac", "ppo"])
+def test_same_seed_gives_identical_runs(tmp_path, algo):
+    a = _train(tmp_path, "a", algo).train()
+    b = _train(tmp_path, "b", algo).train()
+    pd.testing.assert_frame_equal(_metrics(tmp_path / "a"), _metrics(tmp_path / "b"))
+    assert a["mauc_mean"] == b["mauc_mean"]
+    other = _train(tmp_path, "c", algo, seed=2).train()
+    assert other["mauc_mean"] != a["mauc_mean"]
+
+
+@pytest.mark.parametrize("algo", ["cac", "ppo"])
+def test_resume_after_interruption_reaches_the_same_result(tmp_path, algo):
+    whole = _train(tmp_path, "whole", algo).train()
+    interrupted = _train(tmp_path, "part", algo).train(max_updates=3)
+    assert interrupted["interrupted"]
+    with pytest.raises(ValueError, match="already holds a run"):
+        _train(tmp_path, "part", algo)
+    config = preset_config(algo, "car", "smoke", seed=1)
+    resumed = Trainer(config, tmp_path / "part", resume=True, progress=False, log=lambda m: None)
+    assert resumed.state.iteration == 3
+    final = resumed.train()
+    pd.testing.assert_frame_equal(_metrics(tmp_path / "whole"), _metrics(tmp_path / "part"))
+    assert final["mauc_mean"] == whole["mauc_mean"]
+    assert final["env_steps"] == whole["env_steps"] <= config.total_steps
+
+
+def test_run_directory_contents_and_budget(tmp_path):
+    summary = _train(tmp_path, "run").train()
+    run = tmp_path / "run"
+    expected = {"config.json", "metrics.csv", "checkpoint.pt", "policy.pt", "metric.pt"}
+    assert expected | {"dynamics", "test", "summary.json"} <= {p.name for p in run.iterdir()}
+    saved = json.loads((run / "config.json").read_text())
+    assert from_dict(TrainConfig, saved) == preset_config("cac", "car", "smoke", seed=1)
+    # Every simulated step counts: the dynamics data plus all rollouts.
+    metrics = pd.read_csv(run / "metrics.csv")
+    dynamics_steps = int(metrics["env_steps"].iloc[0]) - 16 * 16
+    assert dynamics_steps > 0
+    assert summary["env_steps"] == dynamics_steps + len(metrics) * 16 * 16
+    assert metrics["validation_mauc"].notna().any()
+    payload = load_checkpoint(run / "checkpoint.pt")
+    assert payload["run"]["iteration"] == len(metrics)
+    assert evaluate_run(run, "validation")["bank"] == "validation"
+
+
+def test_corrupt_or_mismatched_checkpoints_give_clear_errors(tmp_path):
+    trainer = _train(tmp_path, "run")
+    trainer.train(max_updates=2)
+    run = tmp_path / "run"
+    good = (run / "checkpoint.pt").read_bytes()
+    (run / "checkpoint.pt").write_bytes(good[: len(good) // 2])
+    config = preset_config("cac", "car", "smoke", seed=1)
+    with pytest.raises(ValueError, match="not a readable checkpoint"):
+        Trainer(config, run, resume=True, progress=False, log=lambda m: None)
+    payload = torch.load(__import__("io").BytesIO(good), weights_only=True)
+    payload["ppo"]["policy"] = {"bogus": torch.zeros(1)}
+    torch.save(payload, run / "checkpoint.pt")
+    with pytest.raises(ValueError, match="does not match this run"):
+        Trainer(config, run, resume=True, progress=False, log=lambda m: None)
+    other = replace(config, {"ppo.epochs": 3})
+    with pytest.raises(ValueError, match="different config"):
+        Trainer(other, run, resume=True, progress=False, log=lambda m: None)
+    torch.save({"kind": "something else"}, tmp_path / "foreign.pt")
+    with pytest.raises(ValueError, match="not a cac run checkpoint"):
+        load_checkpoint(tmp_path / "foreign.pt")
+
+
+def test_config_validation_names_the_field():
+    base = TrainConfig()
+    with pytest.raises(ValueError, match=r"unknown config field ppo\.nope"):
+        replace(base, {"ppo.nope": 1})
+    with pytest.raises(ValueError, match=r"ppo\.num_envs must be an integer"):
+        replace(base, {"ppo.num_envs": "many"})
+    with pytest.raises(ValueError, match=r"cac\.ccm\.lam must be positive"):
+        replace(base, {"cac.ccm.lam": -1.0})
+    with pytest.raises(ValueError, match="unknown system"):
+        TrainConfig(system="boat")
+    assert from_dict(TrainConfig, to_dict(base)) == base
+
+
+def test_too_small_a_budget_is_an_error(tmp_path):
+    with pytest.raises(ValueError, match="leaves no PPO update"):
+        _train(tmp_path, "tiny", "ppo", total_steps=100).train()
+
+
+def test_train_and_eval_commands(tmp_path, capsys):
+    out = tmp_path / "run"
+    argv = ["train", "--system", "turtlebot", "--algo", "ppo", "--preset", "smoke"]
+    assert main([*argv, "--out", str(out), "--set", "ppo.epochs=1", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert {"mauc_mean", "mauc_ci95", "inference_ms", "env_steps"} <= set(summary)
+    assert main(["eval", str(out), "--json"]) == 0
+    evaluated = json.loads(capsys.readouterr().out)
+    assert evaluated["mauc_mean"] == summary["mauc_mean"]
+    assert main(["eval", str(out), "--bank", "validation"]) == 0
+    assert "validation bank: MAUC" in capsys.readouterr().out
+    assert main([*argv, "--out", str(out)]) == 2
+    assert "already holds a run" in capsys.readouterr().err
+    assert main([*argv, "--out", str(tmp_path / "x"), "--set", "ppo.bogus=1"]) == 2
+    assert "unknown config field ppo.bogus" in capsys.readouterr().err
+    assert main(["eval", str(tmp_path / "missing")]) == 2
+    assert "not a run directory" in capsys.readouterr().err
+
+
+def test_cac_run_feeds_certify(tmp_path, capsys):
+    _train(tmp_path, "run").train()
+    run = tmp_path / "run"
+    argv = ["certify", "--dynamics", str(run / "dynamics"), "--metric", str(run / "metric.pt")]
+    assert main([*argv, "--policy", str(run / "policy.pt"), "--samples", "32", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["controller"] == "policy mean"

@@ -69,11 +69,18 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--runs", type=Path, default=Path(__file__).parent / "runs")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    parser.add_argument(
+        "--report-only", action="store_true", help="tabulate finished runs, start none"
+    )
     args = parser.parse_args()
     systems, algos = args.systems.split(","), args.algos.split(",")
     jobs = [(s, a, seed) for s in systems for seed in range(args.seeds) for a in algos]
-    with ThreadPoolExecutor(args.workers) as pool:
-        results = list(pool.map(lambda job: run_job(*job, args.runs), jobs))
+    if args.report_only:
+        done = [args.runs / f"{s}-{a}-{seed}" / "summary.json" for s, a, seed in jobs]
+        results = [json.loads(p.read_text()) for p in done if p.is_file()]
+    else:
+        with ThreadPoolExecutor(args.workers) as pool:
+            results = list(pool.map(lambda job: run_job(*job, args.runs), jobs))
     failed = [r for r in results if "error" in r]
     for r in failed:
         print(f"FAILED {r['system']} {r['algo']} seed {r['seed']}:\n{r['error']}", file=sys.stderr)
@@ -107,7 +114,8 @@ def main() -> None:
             f"{row['wall_seconds']:.0f} | {row['inference_ms']:.3f} |"
         )
     if "car" in systems and "cac" in algos:
-        times = [time_to(args.runs / f"car-cac-{seed}", 1.7) for seed in range(args.seeds)]
+        car_runs = [args.runs / f"car-cac-{seed}" for seed in range(args.seeds)]
+        times = [time_to(r, 1.7) for r in car_runs if (r / "summary.json").is_file()]
         text = ", ".join("not reached" if t is None else f"{t:.0f} s" for t in times)
         reached = [t for t in times if t is not None]
         lines += ["", f"CAC on the Car, wall-clock to validation MAUC ≤ 1.7 per seed: {text}"]

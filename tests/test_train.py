@@ -131,3 +131,14 @@ def test_cac_run_feeds_certify(tmp_path, capsys):
     assert main([*argv, "--policy", str(run / "policy.pt"), "--samples", "32", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["controller"] == "policy mean"
+
+
+def test_lqr_run_directory_works_with_eval(tmp_path, capsys):
+    out = tmp_path / "lqr"
+    argv = ["train", "--system", "car", "--algo", "lqr", "--preset", "smoke", "--out", str(out)]
+    assert main([*argv, "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["algo"] == "lqr" and summary["riccati_fallbacks"] >= 0
+    assert summary["env_steps"] > 0
+    assert main(["eval", str(out), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["mauc_mean"] == summary["mauc_mean"]

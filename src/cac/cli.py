@@ -183,23 +183,22 @@ def _parse_overrides(pairs: Sequence[str]) -> dict[str, object]:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from cac.algos.presets import preset_config
-    from cac.algos.train import Trainer
+    from cac.algos.train import run_training
 
     config = preset_config(
         args.algo, args.system, args.preset, args.seed, **_parse_overrides(args.set)
     )
-    trainer = Trainer(
+    summary = run_training(
         config, args.out, resume=args.resume, progress=not args.json, log=_log(args.json)
     )
-    summary = trainer.train()
     summary["out"] = str(args.out)
     if args.json:
         _print_json(summary)
     else:
         print(_summary_line(summary))
         print(
-            f"{summary['env_steps']} env-steps in {summary['wall_seconds']:.0f} s "
-            f"({summary['env_steps_per_s']:.3g} steps/s); run directory {args.out}"
+            f"{summary['env_steps']} env-steps in {summary['wall_seconds']:.0f} s; "
+            f"run directory {args.out}"
         )
     return 0
 

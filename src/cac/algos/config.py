@@ -10,11 +10,14 @@ from typing import Any
 
 from cac.algos.fit_dynamics import DynamicsConfig
 from cac.certificates.losses import CCMLossConfig
+from cac.control.lqr import LQRConfig
 from cac.rl.ppo import PPOConfig
 from cac.sim.tracking import check_seed
 from cac.systems import available_systems
 
-ALGOS = ("cac", "ppo")
+ALGOS = ("cac", "ppo", "lqr")
+LEARNED = ("cac", "ppo")
+"""Algorithms that train a policy with the PPO core."""
 
 
 @dataclass(frozen=True)
@@ -59,7 +62,9 @@ class TrainConfig:
     """Budget of simulated env-steps, everything included (rollouts, dynamics data)."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
     cac: CACConfig = field(default_factory=CACConfig)
-    """Used by ``algo = "cac"`` only."""
+    """Used by ``algo = "cac"`` (and its dynamics section by ``lqr``)."""
+    lqr: LQRConfig = field(default_factory=LQRConfig)
+    """Used by ``algo = "lqr"`` only."""
     eval_every: int = 5
     """PPO updates between validation-bank evaluations (checkpoint selection)."""
     checkpoint_every: int = 5

@@ -30,7 +30,7 @@ import pandas as pd
 import torch
 from tqdm.auto import tqdm
 
-from cac.algos.config import TrainConfig, from_dict, to_dict
+from cac.algos.config import LEARNED, TrainConfig, from_dict, to_dict
 from cac.algos.fit_dynamics import (
     StepOnlySimulator,
     fit_dynamics,
@@ -41,7 +41,9 @@ from cac.certificates.ccm import closed_loop
 from cac.certificates.losses import ccm_loss
 from cac.certificates.metric import MetricGenerator, save_metric
 from cac.certificates.rewards import MetricReward, metric_reward_from, tracking_reward
+from cac.control.lqr import LQRController
 from cac.eval.banks import make_bank
+from cac.eval.controllers import Controller
 from cac.eval.harness import evaluate
 from cac.io import atomic_write, write_json
 from cac.models.dynamics import LearnedSystem
@@ -338,6 +340,66 @@ class Trainer:
         return summary
 
 
+def fit_model_based(
+    config: TrainConfig,
+    out: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """A run of a controller with nothing to train beyond the dynamics model (LQR).
+
+    Writes config.json, dynamics/ (its data counted in ``env_steps``), test/ and summary.json,
+    so that ``cac eval`` treats the directory like any other run.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    saved = out / "config.json"
+    if saved.is_file() and not resume:
+        raise ValueError(f"{out} already holds a run; pass --resume or use another --out")
+    if saved.is_file() and json.loads(saved.read_text()) != to_dict(config):
+        raise ValueError(f"{out} holds a run with a different config; cannot resume it")
+    write_json(saved, to_dict(config))
+    dyn = config.cac.dynamics
+    start = time.perf_counter()
+    if not (resume and (out / "dynamics" / "model.pt").is_file()):
+        sim = StepOnlySimulator(make_system(config.system), dyn.num_envs)
+        with num_threads(config.threads):
+            result = fit_dynamics(dyn, sim, progress=progress)
+        save_dynamics(out / "dynamics", dyn, result)
+        write_json(out / "dynamics" / "steps.json", {"env_steps": sim.steps_taken})
+        log(f"dynamics: held-out MSE {result.metrics['heldout_mse']:.3g}")
+    wall = time.perf_counter() - start
+    steps = json.loads((out / "dynamics" / "steps.json").read_text())["env_steps"]
+    summary = evaluate_run(out, "test", write=True)
+    summary.update(env_steps=steps, wall_seconds=wall, env_steps_per_s=None)
+    write_json(out / "summary.json", summary)
+    return summary
+
+
+def run_training(
+    config: TrainConfig,
+    out: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Train ``config`` in ``out`` (any algorithm) and return the final summary."""
+    if config.algo in LEARNED:
+        return Trainer(config, out, resume=resume, progress=progress, log=log).train()
+    return fit_model_based(config, out, resume=resume, progress=progress, log=log)
+
+
+def make_run_controller(run_dir: str | Path, config: TrainConfig) -> Controller:
+    """The controller a run directory holds: its best policy, or LQR on its model."""
+    from cac.models.policy import load_policy
+
+    run_dir = Path(run_dir)
+    if config.algo in LEARNED:
+        return PolicyController(load_policy(run_dir / "policy.pt"))
+    return LQRController(load_dynamics(run_dir / "dynamics"), config.lqr)
+
+
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """A run checkpoint, loaded with ``weights_only=True``; clear errors for foreign files."""
     path = Path(path)
@@ -364,13 +426,11 @@ def evaluate_run(run_dir: str | Path, bank: str = "test", write: bool = False) -
     from cac.eval.harness import bank_env, save_evaluation
     from cac.eval.plots import plot_tracking
     from cac.eval.timing import inference_time_ms
-    from cac.models.policy import load_policy
 
     run_dir = Path(run_dir)
     config = load_run_config(run_dir)
     system = make_system(config.system)
-    policy = load_policy(run_dir / "policy.pt")
-    controller = PolicyController(policy)
+    controller = make_run_controller(run_dir, config)
     eval_bank = make_bank(system, bank)
     result = evaluate(system, controller, eval_bank)
     summary = {
@@ -385,6 +445,9 @@ def evaluate_run(run_dir: str | Path, bank: str = "test", write: bool = False) -
         "terminated_fraction": float(result.episodes["terminated"].mean()),
         "inference_ms": inference_time_ms(controller, bank_env(system, eval_bank)[1]),
     }
+    if isinstance(controller, LQRController):
+        # Riccati solves without a stabilising solution during the evaluation (kept visible).
+        summary["riccati_fallbacks"] = controller.fallbacks
     if write:
         save_evaluation(run_dir / bank, result)
         plot_tracking(

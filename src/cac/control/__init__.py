@@ -1,0 +1,1 @@
+"""Model-based controllers: Riccati gains and LQR on the learned model (SPEC §9)."""

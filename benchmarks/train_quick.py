@@ -1,8 +1,9 @@
-"""Test-bank MAUC and training speed of CAC and PPO, ``quick`` preset, several seeds.
+"""Test-bank MAUC and training speed per algorithm, ``quick`` preset, several seeds.
 
     python benchmarks/train_quick.py [--systems car,pvtol,...] [--algos cac,ppo] [--seeds 3]
-        [--workers 2] [--runs benchmarks/runs] [--out benchmarks/results]
+        [--workers 2] [--runs benchmarks/runs] [--out benchmarks/results] [--name train_quick]
 
+Any of the algorithms cac, ppo, c3m, lqr, sd-lqr can be listed.
 Each job is ``cac train --preset quick`` in its own process with one torch thread; finished
 runs (summary.json present) are skipped, interrupted ones resumed. Writes ``train_quick.md``
 and ``train_quick.json``: MAUC mean ± 95% CI over seeds per (system, algo) next to the paper's
@@ -35,6 +36,18 @@ PAPER = {
     ("ppo", "pvtol"): 4.4,
     ("ppo", "neurallander"): 2.5,
     ("ppo", "quadrotor"): 14.0,
+    ("c3m", "car"): 2.3,
+    ("c3m", "pvtol"): 13.0,
+    ("c3m", "neurallander"): 2.2,
+    ("c3m", "quadrotor"): 7.7,
+    ("sd-lqr", "car"): 1.6,
+    ("sd-lqr", "pvtol"): 13.0,
+    ("sd-lqr", "neurallander"): 2.4,
+    ("sd-lqr", "quadrotor"): 7.5,
+    ("lqr", "car"): 1.5,
+    ("lqr", "pvtol"): 13.0,
+    ("lqr", "neurallander"): 2.7,
+    ("lqr", "quadrotor"): 7.2,
 }
 
 
@@ -55,6 +68,10 @@ def run_job(system: str, algo: str, seed: int, runs: Path) -> dict[str, object]:
     return json.loads(done.stdout)
 
 
+def _num(value: float) -> str:
+    return "–" if not np.isfinite(value) else f"{value:.3g}"
+
+
 def time_to(run_dir: Path, target: float) -> float | None:
     metrics = pd.read_csv(run_dir / "metrics.csv")
     reached = metrics[metrics["validation_mauc"] <= target]
@@ -72,6 +89,7 @@ def main() -> None:
     parser.add_argument(
         "--report-only", action="store_true", help="tabulate finished runs, start none"
     )
+    parser.add_argument("--name", default="train_quick", help="stem of the result files")
     args = parser.parse_args()
     systems, algos = args.systems.split(","), args.algos.split(",")
     jobs = [(s, a, seed) for s in systems for seed in range(args.seeds) for a in algos]
@@ -102,7 +120,7 @@ def main() -> None:
             "mauc_mean": mean,
             "mauc_ci95": half,
             "paper": paper,
-            "env_steps_per_s": float(group["env_steps_per_s"].mean()),
+            "env_steps_per_s": float(group["env_steps_per_s"].astype(float).mean()),
             "wall_seconds": float(group["wall_seconds"].mean()),
             "inference_ms": float(group["inference_ms"].median()),
         }
@@ -110,7 +128,7 @@ def main() -> None:
         ci = f" ± {half:.2f}" if half is not None else ""
         lines.append(
             f"| {system} | {algo} | {len(group)} | {mean:.2f}{ci} | "
-            f"{paper if paper is not None else '–'} | {row['env_steps_per_s']:.3g} | "
+            f"{paper if paper is not None else '–'} | {_num(row['env_steps_per_s'])} | "
             f"{row['wall_seconds']:.0f} | {row['inference_ms']:.3f} |"
         )
     if "car" in systems and "cac" in algos:
@@ -126,10 +144,10 @@ def main() -> None:
         lines.append(f"\nFAILED: {r['system']} {r['algo']} seed {r['seed']}")
     command = (
         f"python benchmarks/train_quick.py --systems {args.systems} --algos {args.algos} "
-        f"--seeds {args.seeds} --workers {args.workers}"
+        f"--seeds {args.seeds} --workers {args.workers} --name {args.name}"
     )
-    title = "CAC and PPO, quick preset: test-bank MAUC over seeds"
-    print(write_report(args.out, "train_quick", title, lines, machine_info(command), rows))
+    title = f"{', '.join(algos)}, quick preset: test-bank MAUC over seeds"
+    print(write_report(args.out, args.name, title, lines, machine_info(command), rows))
 
 
 if __name__ == "__main__":

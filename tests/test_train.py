@@ -31,7 +31,7 @@ def test_same_seed_gives_identical_runs(tmp_path, algo):
     assert other["mauc_mean"] != a["mauc_mean"]
 
 
-@pytest.mark.parametrize("algo", ["cac", "ppo"])
+@pytest.mark.parametrize("algo", ["cac", "ppo", "c3m"])
 def test_resume_after_interruption_reaches_the_same_result(tmp_path, algo):
     whole = _train(tmp_path, "whole", algo).train()
     interrupted = _train(tmp_path, "part", algo).train(max_updates=3)

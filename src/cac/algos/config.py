@@ -15,9 +15,11 @@ from cac.rl.ppo import PPOConfig
 from cac.sim.tracking import check_seed
 from cac.systems import available_systems
 
-ALGOS = ("cac", "ppo", "lqr")
-LEARNED = ("cac", "ppo")
-"""Algorithms that train a policy with the PPO core."""
+ALGOS = ("cac", "ppo", "c3m", "lqr", "sd-lqr")
+LEARNED = ("cac", "ppo", "c3m")
+"""Algorithms trained on rollouts of their own controller (the others only fit models)."""
+MODEL_BASED = ("cac", "c3m", "lqr", "sd-lqr")
+"""Algorithms that fit the dynamics model first (its data counted in the budget)."""
 
 
 @dataclass(frozen=True)
@@ -51,6 +53,52 @@ class CACConfig:
 
 
 @dataclass(frozen=True)
+class C3MConfig:
+    """C3M (SPEC §9): controller and deterministic metric trained on Eq. (9) without entropy,
+    on states of the controller's own rollouts (collected with ``ppo.num_envs`` ×
+    ``ppo.rollout_steps`` per round, like every algorithm)."""
+
+    ccm: CCMLossConfig = field(default_factory=CCMLossConfig)
+    hidden: tuple[int, ...] = (128, 128)
+    """Hidden layers of w₁ and w₂."""
+    width: int = 32
+    """c: rows of w₁."""
+    explore_std: float = 0.1
+    """Exploration noise on δu while collecting, as a fraction of U's half-width."""
+    lr: float = 1e-3
+    batch: int = 1024
+    grad_steps: int = 10
+    """Gradient steps on the CCM loss per round of rollouts."""
+
+    def __post_init__(self) -> None:
+        if not self.lr > 0:
+            raise ValueError(f"c3m.lr must be positive, got {self.lr}")
+        for name in ("batch", "grad_steps", "width"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"c3m.{name} must be at least 1, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class SDLQRConfig:
+    """SD-LQR (SPEC §9): the learned factorisation and the Riccati weights."""
+
+    hidden: tuple[int, ...] = (128, 128)
+    steps: int = 3000
+    """Gradient steps fitting A_f, B_fⱼ to the learned model."""
+    batch: int = 1024
+    lr: float = 1e-3
+    q: float = 1.0
+    r: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.batch < 1:
+            raise ValueError("sd_lqr.steps and sd_lqr.batch must be at least 1")
+        for name in ("lr", "q", "r"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"sd_lqr.{name} must be positive, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """One training run: algorithm, system, seed, budget and every hyper-parameter."""
 
@@ -62,9 +110,13 @@ class TrainConfig:
     """Budget of simulated env-steps, everything included (rollouts, dynamics data)."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
     cac: CACConfig = field(default_factory=CACConfig)
-    """Used by ``algo = "cac"`` (and its dynamics section by ``lqr``)."""
+    """Used by ``algo = "cac"``; its dynamics section by every model-based algorithm."""
     lqr: LQRConfig = field(default_factory=LQRConfig)
     """Used by ``algo = "lqr"`` only."""
+    c3m: C3MConfig = field(default_factory=C3MConfig)
+    """Used by ``algo = "c3m"`` only."""
+    sd_lqr: SDLQRConfig = field(default_factory=SDLQRConfig)
+    """Used by ``algo = "sd-lqr"`` only."""
     eval_every: int = 5
     """PPO updates between validation-bank evaluations (checkpoint selection)."""
     checkpoint_every: int = 5

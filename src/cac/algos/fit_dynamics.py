@@ -166,6 +166,8 @@ def uniform_transitions(system: ControlAffineSystem, count: int, seed: int) -> T
 class FitResult(NamedTuple):
     model: DynamicsModel
     metrics: dict[str, Any]
+    train_states: Tensor
+    """(K, n) the states of the training transitions (SD-LQR fits its factorisation there)."""
 
 
 def fit_dynamics(
@@ -204,7 +206,7 @@ def fit_dynamics(
         "collect_seconds": collect_s,
         "train_seconds": train_s,
     }
-    return FitResult(model, metrics)
+    return FitResult(model, metrics, train.x)
 
 
 def save_dynamics(out: str | Path, config: DynamicsConfig, result: FitResult) -> Path:

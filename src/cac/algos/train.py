@@ -30,7 +30,7 @@ import pandas as pd
 import torch
 from tqdm.auto import tqdm
 
-from cac.algos.config import LEARNED, TrainConfig, from_dict, to_dict
+from cac.algos.config import LEARNED, MODEL_BASED, TrainConfig, from_dict, to_dict
 from cac.algos.fit_dynamics import (
     StepOnlySimulator,
     fit_dynamics,
@@ -42,10 +42,12 @@ from cac.certificates.losses import ccm_loss
 from cac.certificates.metric import MetricGenerator, save_metric
 from cac.certificates.rewards import MetricReward, metric_reward_from, tracking_reward
 from cac.control.lqr import LQRController
+from cac.control.sdlqr import SDLQRController, fit_sdc, load_sdc, save_sdc
 from cac.eval.banks import make_bank
 from cac.eval.controllers import Controller
 from cac.eval.harness import evaluate
 from cac.io import atomic_write, write_json
+from cac.models.c3m import C3MController, C3MNetConfig, load_c3m, save_c3m
 from cac.models.dynamics import LearnedSystem
 from cac.models.policy import Critic, GaussianPolicy, PolicyConfig, PolicyController, save_policy
 from cac.rl.ppo import PPO, collect, flatten
@@ -100,13 +102,22 @@ class Trainer:
         }
         torch.manual_seed(seeds["networks"])
         c = config.ppo
-        self.policy = GaussianPolicy(
-            PolicyConfig(config.system, c.actor_hidden, c.init_std), self.system
-        )
-        self.ppo = PPO(self.policy, Critic(self.system, c.critic_hidden), c)
         self.cmg: MetricGenerator | None = None
         self.learned: LearnedSystem | None = None
+        self.ppo: PPO | None = None
         reward = tracking_reward
+        if config.algo == "c3m":
+            c3m = config.c3m
+            net = C3MNetConfig(config.system, c3m.hidden, c3m.width, c3m.explore_std)
+            self.policy = C3MController(net, self.system)
+            self.cmg = MetricGenerator.for_system(self.system, stochastic=False)
+            parameters = [*self.policy.parameters(), *self.cmg.parameters()]
+            self.c3m_optimiser = torch.optim.Adam(parameters, lr=c3m.lr)
+        else:
+            self.policy = GaussianPolicy(
+                PolicyConfig(config.system, c.actor_hidden, c.init_std), self.system
+            )
+            self.ppo = PPO(self.policy, Critic(self.system, c.critic_hidden), c)
         if config.algo == "cac":
             self.cmg = MetricGenerator.for_system(self.system)
             self.cmg_optimiser = torch.optim.Adam(self.cmg.parameters(), lr=config.cac.cmg_lr)
@@ -122,7 +133,7 @@ class Trainer:
                 f"({self.state.env_steps} env-steps)"
             )
         else:
-            if config.algo == "cac":
+            if config.algo in MODEL_BASED:
                 self._pretrain_dynamics(seeds["dynamics"])
             self.env.reset(seeds["env"] % 2**32)
 
@@ -186,6 +197,37 @@ class Trainer:
             self.cmg_optimiser.step()
             parts = {f"cmg_{k}": float(v.detach()) for k, v in loss.parts.items()}
             parts["cmg_loss"] = float(loss.total.detach())
+        return parts
+
+    def _c3m_round(self, rollout: Rollout) -> dict[str, float]:
+        """Gradient steps on Eq. (9) (no entropy) for the C3M controller and metric jointly."""
+        assert self.cmg is not None and self.learned is not None
+        c = self.config.c3m
+        obs = flatten(rollout.obs)
+        parts: dict[str, float] = {}
+        for _ in range(c.grad_steps):
+            size = obs.x.shape[0]
+            idx = torch.randint(size, (min(c.batch, size),), generator=self.generators["cmg"])
+            x, x_ref, u_ref, t = (f[idx] for f in obs)
+            # u and K keep their graph: the controller learns through C_M.
+            loop = closed_loop(self.learned, x, x_ref, u_ref, self.policy.mean, t)
+            loss = ccm_loss(
+                self.cmg.W,
+                loop,
+                x,
+                self.system.state_error(x, x_ref),
+                c.ccm,
+                generator=self.generators["cmg"],
+            )
+            if not torch.isfinite(loss.total):
+                raise RuntimeError("the C3M loss became non-finite; lower c3m.lr")
+            self.c3m_optimiser.zero_grad(set_to_none=True)
+            loss.total.backward()
+            params = [*self.policy.parameters(), *self.cmg.parameters()]
+            torch.nn.utils.clip_grad_norm_(params, 10.0)
+            self.c3m_optimiser.step()
+            parts = {f"c3m_{k}": float(v.detach()) for k, v in loss.parts.items()}
+            parts["c3m_loss"] = float(loss.total.detach())
         return parts
 
     def _relabel(self, rollout: Rollout) -> Rollout:
@@ -261,7 +303,10 @@ class Trainer:
             rollout = self._relabel(rollout)
         row["reward_mean"] = float(rollout.rewards.mean())
         row["terminated_fraction"] = float(rollout.terminated.float().mean())
-        row.update(self.ppo.update(rollout, self.generators["ppo"]))
+        if self.ppo is None:
+            row.update(self._c3m_round(rollout))
+        else:
+            row.update(self.ppo.update(rollout, self.generators["ppo"]))
         s.iteration += 1
         return row
 
@@ -271,7 +316,10 @@ class Trainer:
 
     def _save_best(self) -> None:
         extra = {"iteration": self.state.iteration, "validation_mauc": self.state.best_mauc}
-        save_policy(self.out / "policy.pt", self.policy, extra)
+        if isinstance(self.policy, C3MController):
+            save_c3m(self.out / "policy.pt", self.policy, extra)
+        else:
+            save_policy(self.out / "policy.pt", self.policy, extra)
         if self.cmg is not None:
             save_metric(self.out / "metric.pt", self.cmg, extra)
 
@@ -288,12 +336,17 @@ class Trainer:
                 "best_iteration": s.best_iteration,
                 "rows": s.rows,
             },
-            "ppo": self.ppo.state_dict(),
             "env": self.env.state_dict(),
             "generators": {k: g.get_state() for k, g in self.generators.items()},
         }
+        if self.ppo is not None:
+            payload["ppo"] = self.ppo.state_dict()
+        else:
+            payload["controller"] = self.policy.state_dict()
+            payload["c3m_optimiser"] = self.c3m_optimiser.state_dict()
         if self.cmg is not None:
             payload["cmg"] = self.cmg.state_dict()
+        if self.config.algo == "cac":
             payload["cmg_optimiser"] = self.cmg_optimiser.state_dict()
         atomic_write(self.out / "checkpoint.pt", lambda p: torch.save(payload, p))
 
@@ -311,16 +364,21 @@ class Trainer:
             list(run["rows"]),
         )
         try:
-            self.ppo.load_state_dict(payload["ppo"])
+            if self.ppo is not None:
+                self.ppo.load_state_dict(payload["ppo"])
+            else:
+                self.policy.load_state_dict(payload["controller"])
+                self.c3m_optimiser.load_state_dict(payload["c3m_optimiser"])
             self.env.load_state_dict(payload["env"])
             for name, g in self.generators.items():
                 g.set_state(payload["generators"][name])
             if self.cmg is not None:
                 self.cmg.load_state_dict(payload["cmg"])
+            if self.config.algo == "cac":
                 self.cmg_optimiser.load_state_dict(payload["cmg_optimiser"])
         except (KeyError, RuntimeError, ValueError) as e:
             raise ValueError(f"{path} does not match this run ({e})") from None
-        if self.config.algo == "cac":
+        if self.config.algo in MODEL_BASED:
             self.learned = load_dynamics(self.out / "dynamics")
             for p in self.learned.model.parameters():
                 p.requires_grad_(False)
@@ -347,10 +405,11 @@ def fit_model_based(
     progress: bool = True,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-    """A run of a controller with nothing to train beyond the dynamics model (LQR).
+    """A run of a controller with nothing to train beyond models fitted to data (LQR, SD-LQR).
 
-    Writes config.json, dynamics/ (its data counted in ``env_steps``), test/ and summary.json,
-    so that ``cac eval`` treats the directory like any other run.
+    Writes config.json, dynamics/ (its data counted in ``env_steps``), for SD-LQR sdc.pt,
+    test/ and summary.json, so that ``cac eval`` treats the directory like any other run.
+    Resuming refits (the fit is deterministic and takes seconds to minutes).
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -362,17 +421,25 @@ def fit_model_based(
     write_json(saved, to_dict(config))
     dyn = config.cac.dynamics
     start = time.perf_counter()
-    if not (resume and (out / "dynamics" / "model.pt").is_file()):
-        sim = StepOnlySimulator(make_system(config.system), dyn.num_envs)
-        with num_threads(config.threads):
-            result = fit_dynamics(dyn, sim, progress=progress)
+    system = make_system(config.system)
+    sim = StepOnlySimulator(system, dyn.num_envs)
+    with num_threads(config.threads):
+        result = fit_dynamics(dyn, sim, progress=progress)
         save_dynamics(out / "dynamics", dyn, result)
-        write_json(out / "dynamics" / "steps.json", {"env_steps": sim.steps_taken})
         log(f"dynamics: held-out MSE {result.metrics['heldout_mse']:.3g}")
+        if config.algo == "sd-lqr":
+            c = config.sd_lqr
+            learned = LearnedSystem(system.spec, result.model.eval())
+            for p in learned.model.parameters():
+                p.requires_grad_(False)
+            sdc, metrics = fit_sdc(
+                learned, result.train_states, c.hidden, c.steps, c.batch, c.lr, config.seed
+            )
+            save_sdc(out / "sdc.pt", sdc, metrics)
+            log(f"SD-LQR factorisation: held-out relative error {metrics}")
     wall = time.perf_counter() - start
-    steps = json.loads((out / "dynamics" / "steps.json").read_text())["env_steps"]
     summary = evaluate_run(out, "test", write=True)
-    summary.update(env_steps=steps, wall_seconds=wall, env_steps_per_s=None)
+    summary.update(env_steps=sim.steps_taken, wall_seconds=wall, env_steps_per_s=None)
     write_json(out / "summary.json", summary)
     return summary
 
@@ -395,8 +462,14 @@ def make_run_controller(run_dir: str | Path, config: TrainConfig) -> Controller:
     from cac.models.policy import load_policy
 
     run_dir = Path(run_dir)
+    if config.algo == "c3m":
+        return PolicyController(load_c3m(run_dir / "policy.pt"))
     if config.algo in LEARNED:
         return PolicyController(load_policy(run_dir / "policy.pt"))
+    if config.algo == "sd-lqr":
+        return SDLQRController(
+            load_dynamics(run_dir / "dynamics"), load_sdc(run_dir / "sdc.pt"), config.sd_lqr
+        )
     return LQRController(load_dynamics(run_dir / "dynamics"), config.lqr)
 
 
@@ -445,7 +518,7 @@ def evaluate_run(run_dir: str | Path, bank: str = "test", write: bool = False) -
         "terminated_fraction": float(result.episodes["terminated"].mean()),
         "inference_ms": inference_time_ms(controller, bank_env(system, eval_bank)[1]),
     }
-    if isinstance(controller, LQRController):
+    if isinstance(controller, (LQRController, SDLQRController)):
         # Riccati solves without a stabilising solution during the evaluation (kept visible).
         summary["riccati_fallbacks"] = controller.fallbacks
     if write:

@@ -1,0 +1,173 @@
+"""SD-LQR (Richards, Slotine, Azizan, Pavone, ICML 2023; SPEC §9).
+
+A learned state-dependent factorisation of the learned model around the reference,
+
+    f̂(x) − f̂(x*) ≈ A_f(x, x*)·e,   b̂ⱼ(x) − b̂ⱼ(x*) ≈ B_fⱼ(x, x*)·e,   e = x − x*,
+
+gives the error dynamics ė ≈ (A_f + Σⱼ u*ⱼ B_fⱼ) e + B̂(x) δu; each step solves the CARE for
+that pair and applies δu = −R⁻¹B̂ᵀP e.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from cac.control.lqr import LQRConfig, LQRGains
+from cac.io import atomic_write
+from cac.models.mlp import mlp
+from cac.models.policy import ObservationEncoder
+from cac.sim.references import uniform
+from cac.sim.tracking import Observation
+from cac.systems import make_system
+from cac.systems.base import ControlAffineSystem
+
+
+class SDCFactorisation(nn.Module):
+    """(x, x*) → A_f: (N, n, n) and B_f: (N, m, n, n), scaled to the model's units."""
+
+    def __init__(
+        self, system: ControlAffineSystem, xdot_scale: Tensor, hidden: tuple[int, ...]
+    ) -> None:
+        super().__init__()
+        self.system_name, self.hidden = system.name, tuple(hidden)
+        n, m = system.n, system.m
+        self.n, self.m = n, m
+        self.encoder = ObservationEncoder(system)
+        self.net = mlp(2 * n, hidden, n * n * (1 + m))
+        e_scale = self.encoder.e_scale
+        # A_f[i, k] ~ ẋᵢ / eₖ and B_fⱼ[i, k] ~ ẋᵢ / (uⱼ eₖ).
+        self.register_buffer("A_scale", xdot_scale.float()[:, None] / e_scale[None, :])
+        u_scale = self.encoder.u_scale
+        self.register_buffer("B_scale", self.A_scale[None] / u_scale[:, None, None])
+
+    def forward(self, x: Tensor, x_ref: Tensor) -> tuple[Tensor, Tensor]:
+        enc = self.encoder
+        z = torch.cat(((x - enc.x_center) / enc.x_scale, (x_ref - enc.x_center) / enc.x_scale), -1)
+        raw = self.net(z).reshape(-1, 1 + self.m, self.n, self.n)
+        return raw[:, 0] * self.A_scale, raw[:, 1:] * self.B_scale
+
+
+def sdc_residuals(
+    sdc: SDCFactorisation, model: ControlAffineSystem, x: Tensor, x_ref: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Factorisation errors and targets: (f̂(x) − f̂(x*) − A_f e, Δf, Δb − B_f e, Δb)."""
+    e = model.state_error(x, x_ref)
+    with torch.no_grad():
+        delta_f = model.f(x) - model.f(x_ref)
+        delta_b = (model.B(x) - model.B(x_ref)).transpose(1, 2)  # (N, m, n): Δbⱼ
+    A_f, B_f = sdc(x, x_ref)
+    res_f = delta_f - torch.einsum("nik,nk->ni", A_f, e)
+    res_b = delta_b - torch.einsum("njik,nk->nji", B_f, e)
+    return res_f, delta_f, res_b, delta_b
+
+
+def _pairs(
+    system: ControlAffineSystem, states: Tensor, count: int, generator: torch.Generator
+) -> tuple[Tensor, Tensor]:
+    """x from the data states; x* = clip_X(x − e), e ~ U(Xₑ) (at least 10% of X where Xₑ is 0)."""
+    x = states[torch.randint(states.shape[0], (count,), generator=generator)]
+    half = torch.maximum((system.xe_max - system.xe_min) / 2, 0.1 * (system.x_max - system.x_min))
+    e = uniform(-half, half, count, generator)
+    return x, system.wrap(torch.clamp(x - e, system.x_min, system.x_max))
+
+
+def fit_sdc(
+    model: ControlAffineSystem,
+    states: Tensor,
+    hidden: tuple[int, ...] = (128, 128),
+    steps: int = 3000,
+    batch: int = 1024,
+    lr: float = 1e-3,
+    seed: int = 0,
+) -> tuple[SDCFactorisation, dict[str, float]]:
+    """Fit A_f, B_fⱼ to the learned ``model`` on pairs around the dynamics data ``states``."""
+    generator = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    xdot_scale = getattr(getattr(model, "model", None), "xdot_scale", torch.ones(model.n))
+    sdc = SDCFactorisation(model, xdot_scale, hidden)
+    optimiser = torch.optim.Adam(sdc.parameters(), lr=lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, steps)
+    norm = xdot_scale.float()
+    for _ in range(steps):
+        x, x_ref = _pairs(model, states, batch, generator)
+        res_f, _, res_b, _ = sdc_residuals(sdc, model, x, x_ref)
+        loss = ((res_f / norm) ** 2).sum(-1).mean() + ((res_b / norm) ** 2).sum((-1, -2)).mean()
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+        schedule.step()
+    x, x_ref = _pairs(model, states, 4096, torch.Generator().manual_seed(seed + 1))
+    with torch.no_grad():
+        res_f, delta_f, res_b, delta_b = sdc_residuals(sdc, model, x, x_ref)
+    # One relative error over (Δf, Δb): Δb vanishes for a state-independent B.
+    residual = torch.sqrt(res_f.square().sum() + res_b.square().sum())
+    target = torch.sqrt(delta_f.square().sum() + delta_b.square().sum()).clamp_min(1e-12)
+    metrics = {
+        "heldout_rel_error": float(residual / target),
+        "heldout_f_rel_error": float(res_f.norm() / delta_f.norm().clamp_min(1e-12)),
+    }
+    return sdc.eval(), metrics
+
+
+class SDLQRController:
+    """δu = −R⁻¹B̂(x)ᵀP e with P from the CARE of (A_f + Σⱼ u*ⱼ B_fⱼ, B̂(x)) at every step."""
+
+    def __init__(
+        self, model: ControlAffineSystem, sdc: SDCFactorisation, config: Any | None = None
+    ) -> None:
+        self.model, self.sdc = model, sdc
+        q, r = (1.0, 1.0) if config is None else (config.q, config.r)
+        self.gains = LQRGains(LQRConfig(q, r), model.n, model.m)
+        self._last: Tensor | None = None
+
+    @property
+    def fallbacks(self) -> int:
+        return self.gains.fallbacks
+
+    def __call__(self, obs: Observation) -> Tensor:
+        x, x_ref, u_ref = (f.float() for f in obs[:3])
+        with torch.no_grad():
+            A_f, B_f = self.sdc(x, x_ref)
+            A = A_f + torch.einsum("nj,njik->nik", u_ref, B_f)
+            B = self.model.B(x)
+        previous = (
+            self._last if self._last is not None and self._last.shape[0] == x.shape[0] else None
+        )
+        K, _ = self.gains.solve(A, B, previous)
+        self._last = K
+        e = self.model.state_error(obs.x, obs.x_ref).double()
+        return -torch.einsum("nij,nj->ni", K, e).to(obs.x.dtype)
+
+
+def save_sdc(path: str | Path, sdc: SDCFactorisation, metrics: dict[str, float]) -> None:
+    payload = {
+        "kind": "cac-sdc",
+        "system": sdc.system_name,
+        "hidden": list(sdc.hidden),
+        "state_dict": sdc.state_dict(),
+        "metrics": metrics,
+    }
+    atomic_write(Path(path), lambda p: torch.save(payload, p))
+
+
+def load_sdc(path: str | Path) -> SDCFactorisation:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no SD-LQR factorisation at {path}")
+    try:
+        payload = torch.load(path, weights_only=True)
+    except Exception as e:
+        raise ValueError(f"{path}: not a readable checkpoint ({e})") from None
+    if not isinstance(payload, dict) or payload.get("kind") != "cac-sdc":
+        raise ValueError(f"{path}: not a cac SD-LQR factorisation")
+    system = make_system(payload["system"])
+    sdc = SDCFactorisation(system, torch.ones(system.n), tuple(payload["hidden"]))
+    try:
+        sdc.load_state_dict(payload["state_dict"])
+    except RuntimeError as e:
+        raise ValueError(f"{path}: weights do not match ({e})") from None
+    return sdc.eval()

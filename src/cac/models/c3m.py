@@ -1,0 +1,101 @@
+"""The C3M controller δu = w₂(x, x*)·tanh(w₁(x, x*)·e) (Sun, Jha, Fan, CoRL 2020; SPEC §9).
+
+w₁: (x, x*) → R^{c×n} and w₂: (x, x*) → R^{m×c} are MLPs over the box-normalised states; e is
+the tracking error scaled by Xₑ (angles wrapped) and δu is scaled by U's half-width. The same
+:meth:`mean` / :meth:`std` interface as the PPO actor lets the shared rollout collector drive it
+(with a fixed exploration std).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from cac.io import atomic_write
+from cac.models.mlp import mlp
+from cac.models.policy import ObservationEncoder
+from cac.sim.tracking import Observation
+from cac.systems import make_system
+from cac.systems.base import ControlAffineSystem, wrapped_difference
+
+
+@dataclass(frozen=True)
+class C3MNetConfig:
+    system: str
+    hidden: tuple[int, ...] = (128, 128)
+    width: int = 32
+    """c: rows of w₁ (the width of the tanh layer)."""
+    explore_std: float = 0.1
+    """Std of the exploration noise on δu while collecting, as a fraction of U's half-width."""
+
+    def __post_init__(self) -> None:
+        if self.width < 1 or not self.hidden or min(self.hidden) < 1:
+            raise ValueError("c3m.width and c3m.hidden must be positive")
+        if not self.explore_std > 0:
+            raise ValueError(f"c3m.explore_std must be positive, got {self.explore_std}")
+
+
+class C3MController(nn.Module):
+    """δu = s_U ∘ w₂(x, x*) tanh(w₁(x, x*) ẽ), ẽ = e / half-width(Xₑ)."""
+
+    def __init__(self, config: C3MNetConfig, system: ControlAffineSystem | None = None) -> None:
+        super().__init__()
+        system = make_system(config.system) if system is None else system
+        self.config = config
+        self.n, self.m, self.c = system.n, system.m, config.width
+        self.encoder = ObservationEncoder(system)
+        self.w1 = mlp(2 * system.n, config.hidden, self.c * system.n)
+        self.w2 = mlp(2 * system.n, config.hidden, system.m * self.c)
+
+    def mean(self, x: Tensor, x_ref: Tensor, u_ref: Tensor, t: Tensor) -> Tensor:
+        """δu: (N, m); u* and t are not inputs of C3M's controller."""
+        enc = self.encoder
+        states = torch.cat(
+            ((x - enc.x_center) / enc.x_scale, (x_ref - enc.x_center) / enc.x_scale), -1
+        )
+        e = wrapped_difference(x, x_ref, enc.wrapped) if enc.wrapped.any() else x - x_ref
+        w1 = self.w1(states).reshape(-1, self.c, self.n)
+        w2 = self.w2(states).reshape(-1, self.m, self.c)
+        hidden = torch.tanh(torch.einsum("ncj,nj->nc", w1, e / enc.e_scale))
+        return enc.u_scale * torch.einsum("nmc,nc->nm", w2, hidden)
+
+    def std(self) -> Tensor:
+        """Exploration std of δu while collecting: (m,)."""
+        return self.config.explore_std * self.encoder.u_scale
+
+    def forward(self, obs: Observation) -> Tensor:
+        return self.mean(*obs)
+
+
+def save_c3m(
+    path: str | Path, controller: C3MController, extra: dict[str, Any] | None = None
+) -> None:
+    config = asdict(controller.config)
+    config["hidden"] = list(config["hidden"])
+    payload = {"kind": "cac-c3m", "config": config, "state_dict": controller.state_dict()}
+    payload["extra"] = extra or {}
+    atomic_write(Path(path), lambda p: torch.save(payload, p))
+
+
+def load_c3m(path: str | Path) -> C3MController:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no C3M controller checkpoint at {path}")
+    try:
+        payload = torch.load(path, weights_only=True)
+    except Exception as e:
+        raise ValueError(f"{path}: not a readable checkpoint ({e})") from None
+    if not isinstance(payload, dict) or payload.get("kind") != "cac-c3m":
+        raise ValueError(f"{path}: not a cac C3M controller checkpoint")
+    raw = dict(payload["config"])
+    raw["hidden"] = tuple(raw["hidden"])
+    try:
+        controller = C3MController(C3MNetConfig(**raw))
+        controller.load_state_dict(payload["state_dict"])
+    except (TypeError, ValueError, RuntimeError) as e:
+        raise ValueError(f"{path}: weights do not match the saved config ({e})") from None
+    return controller.eval()

@@ -233,6 +233,54 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from cac.experiments.sweep import plan, run_sweep
+
+    jobs = plan(
+        _names(args.systems),
+        _names(args.algos),
+        range(args.seeds),
+        args.preset,
+        args.out,
+        _parse_overrides(args.set),
+    )
+    results = run_sweep(
+        jobs, args.out, args.backend, args.workers, args.address, progress=not args.json
+    )
+    failed = [r for r in results if r["status"] == "failed"]
+    counts = {status: sum(r["status"] == status for r in results) for status in _STATUSES}
+    if args.json:
+        _print_json({"jobs": len(jobs), **counts, "failed_jobs": failed, "out": str(args.out)})
+    else:
+        print(", ".join(f"{v} {k}" for k, v in counts.items()) + f"; summary {args.out}/sweep.json")
+        for r in failed:
+            print(f"FAILED {r['system']} / {r['method']} / seed {r['seed']}: {r['error']}")
+    return 1 if failed else 0
+
+
+_STATUSES = ("done", "resumed", "skipped", "failed")
+
+
+def _names(text: str) -> list[str]:
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise ValueError("give at least one name (comma-separated)")
+    return names
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from cac.experiments.report import build_report
+
+    result = build_report(args.runs, args.out)
+    if args.json:
+        _print_json(result)
+    else:
+        print(f"report of {result['runs']} runs in {args.out}: " + ", ".join(result["files"]))
+        if result["unfinished"]:
+            print(f"left out {len(result['unfinished'])} unfinished runs")
+    return 0
+
+
 def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -322,6 +370,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bank", choices=SPLITS, default="test")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_eval)
+
+    from cac.experiments.sweep import BACKENDS
+
+    p = sub.add_parser("sweep", help="train every (system, method, seed); resumable")
+    p.add_argument("--systems", required=True, help="comma-separated, e.g. car,pvtol")
+    p.add_argument(
+        "--algos",
+        required=True,
+        help="comma-separated methods: cac, cac-no-entropy, ppo, c3m, lqr, sd-lqr",
+    )
+    p.add_argument("--seeds", type=_positive_int, default=10, help="seeds 0 … N−1")
+    p.add_argument("--preset", choices=PRESETS, default="quick")
+    p.add_argument("--out", required=True, help="sweep directory (runs/ and sweep.json)")
+    p.add_argument("--backend", choices=BACKENDS, default="local")
+    p.add_argument("--workers", type=_positive_int, default=2, help="parallel jobs")
+    p.add_argument("--address", help="Ray cluster address (ray backend; default: a local Ray)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("report", help="Table 1 and Figures 2 and 6 from run directories")
+    p.add_argument("runs", help="a sweep directory (or any directory holding runs)")
+    p.add_argument("--out", required=True, help="report directory")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_report)
     return parser
 
 

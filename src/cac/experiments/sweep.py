@@ -1,0 +1,192 @@
+"""Run many training jobs: a local process pool by default, or a Ray cluster.
+
+Each job is one ``cac train`` run in its own directory ``OUT/runs/SYSTEM/METHOD/seedS``. The
+sweep is resumable: a job whose directory holds ``summary.json`` is skipped, one with a
+checkpoint continues from it. A failing job is recorded with its error and does not stop the
+others. ``OUT/sweep.json`` lists every job with its status.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import traceback
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+from tqdm.auto import tqdm
+
+from cac.io import write_json
+
+METHODS: dict[str, tuple[str, dict[str, Any]]] = {
+    "cac": ("cac", {}),
+    "cac-no-entropy": ("cac", {"cac.cmg_entropy": False}),
+    "ppo": ("ppo", {}),
+    "c3m": ("c3m", {}),
+    "lqr": ("lqr", {}),
+    "sd-lqr": ("sd-lqr", {}),
+}
+"""Sweep method → (algorithm, config overrides). ``cac-no-entropy`` is the paper's ablation."""
+
+BACKENDS = ("local", "ray")
+
+
+@dataclass(frozen=True)
+class Job:
+    system: str
+    method: str
+    seed: int
+    preset: str
+    out: str
+    overrides: dict[str, Any] = field(default_factory=dict)
+
+
+def plan(
+    systems: Sequence[str],
+    methods: Sequence[str],
+    seeds: Iterable[int],
+    preset: str,
+    out: str | Path,
+    overrides: dict[str, Any] | None = None,
+) -> list[Job]:
+    """Every (system, method, seed) job, with clear errors for unknown names."""
+    from cac.algos.presets import PRESETS
+    from cac.systems import available_systems
+
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown method {unknown[0]!r}; choose from: {', '.join(METHODS)}")
+    bad = [s for s in systems if s not in available_systems()]
+    if bad:
+        raise ValueError(
+            f"unknown system {bad[0]!r}; choose from: {', '.join(available_systems())}"
+        )
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose from: {', '.join(PRESETS)}")
+    root = Path(out) / "runs"
+    return [
+        Job(
+            system,
+            method,
+            seed,
+            preset,
+            str(root / system / method / f"seed{seed}"),
+            overrides or {},
+        )
+        for system in systems
+        for method in methods
+        for seed in seeds
+    ]
+
+
+def run_job(job: Job) -> dict[str, Any]:
+    """Run one job in this process (one torch thread) and report its status; never raises."""
+    import json
+
+    import torch
+
+    torch.set_num_threads(1)
+    out = Path(job.out)
+    record: dict[str, Any] = asdict(job)
+    summary_path = out / "summary.json"
+    if summary_path.is_file():
+        return {**record, "status": "skipped", "summary": json.loads(summary_path.read_text())}
+    start = time.perf_counter()
+    try:
+        from cac.algos.presets import preset_config
+        from cac.algos.train import run_training
+
+        algo, method_overrides = METHODS[job.method]
+        config = preset_config(
+            algo, job.system, job.preset, job.seed, **{**method_overrides, **job.overrides}
+        )
+        resume = (out / "config.json").is_file()
+        summary = run_training(config, out, resume=resume, progress=False, log=lambda m: None)
+        record.update(status="resumed" if resume else "done", summary=summary)
+    except Exception as e:  # a failing job is reported, the others go on
+        record.update(
+            status="failed",
+            error=f"{type(e).__name__}: {e}",
+            traceback=traceback.format_exc(limit=8),
+        )
+    record["seconds"] = time.perf_counter() - start
+    return record
+
+
+def _local(jobs: list[Job], workers: int) -> Iterable[dict[str, Any]]:
+    # spawn: a fresh interpreter per worker, so no torch thread pool is inherited by fork.
+    env = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    os.environ.update(env)
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(run_job, job) for job in jobs]
+        for future in as_completed(futures):
+            yield future.result()
+
+
+def _ray(jobs: list[Job], workers: int, address: str | None) -> Iterable[dict[str, Any]]:
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError(
+            'the ray backend needs Ray: pip install "contraction-actor-critic[ray]"'
+        ) from None
+    started = not ray.is_initialized()
+    if started:
+        if address:
+            ray.init(address=address)
+        else:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    remote = ray.remote(num_cpus=1, runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})(run_job)
+    pending = [remote.remote(job) for job in jobs]
+    try:
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(ready[0])
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def run_sweep(
+    jobs: list[Job],
+    out: str | Path,
+    backend: str = "local",
+    workers: int = 2,
+    address: str | None = None,
+    progress: bool = True,
+    on_result: Callable[[dict[str, Any]], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Run ``jobs`` on ``backend``; writes ``OUT/sweep.json`` after every finished job."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose from: {', '.join(BACKENDS)}")
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    stream = _local(jobs, workers) if backend == "local" else _ray(jobs, workers, address)
+    results: list[dict[str, Any]] = []
+    bar = tqdm(total=len(jobs), desc=f"sweep ({backend})", unit="run", disable=not progress)
+    start = time.perf_counter()
+    for result in stream:
+        results.append(result)
+        failed = sum(r["status"] == "failed" for r in results)
+        bar.update(1)
+        bar.set_postfix(failed=failed)
+        if on_result is not None:
+            on_result(result)
+        write_json(
+            out / "sweep.json",
+            {
+                "backend": backend,
+                "workers": workers,
+                "seconds": time.perf_counter() - start,
+                "jobs": len(jobs),
+                "results": sorted(results, key=lambda r: r["out"]),
+            },
+        )
+    bar.close()
+    return sorted(results, key=lambda r: r["out"])

@@ -1,0 +1,144 @@
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from cac.cli import main
+from cac.experiments.report import (
+    bootstrap_ci,
+    build_report,
+    find_runs,
+    interquartile_mean,
+    table1,
+)
+from cac.experiments.sweep import Job, plan, run_sweep
+
+
+def _tiny(tmp_path):
+    return plan(["car", "turtlebot"], ["ppo", "lqr"], range(2), "smoke", tmp_path / "sweep")
+
+
+@pytest.mark.slow
+def test_tiny_sweep_report_and_resume(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    argv = ["sweep", "--systems", "car,turtlebot", "--algos", "ppo,lqr", "--seeds", "2"]
+    argv += ["--preset", "smoke", "--out", str(out), "--workers", "2", "--json"]
+    assert main(argv) == 0
+    first = json.loads(capsys.readouterr().out)
+    assert first["done"] == 8 and first["failed"] == 0
+    assert len(json.loads((out / "sweep.json").read_text())["results"]) == 8
+
+    # An interrupted sweep: one run lost its summary, another never started.
+    (out / "runs" / "car" / "ppo" / "seed1" / "summary.json").unlink()
+    import shutil
+
+    shutil.rmtree(out / "runs" / "turtlebot" / "lqr" / "seed0")
+    assert main(argv) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert again["skipped"] == 6 and again["resumed"] == 1 and again["done"] == 1
+
+    report = tmp_path / "report"
+    assert main(["report", str(out), "--out", str(report), "--json"]) == 0
+    built = json.loads(capsys.readouterr().out)
+    assert built["runs"] == 8 and not built["unfinished"]
+    names = {p.name for p in report.iterdir()}
+    assert {"table1.md", "table1.csv", "table1.tex", "README.md"} <= names
+    assert {"figure2_tracking_error.png", "figure2_tracking_error.pdf"} <= names
+    assert {"figure6_trajectories.png", "figure6_trajectories.pdf"} <= names
+    table = pd.read_csv(report / "table1.csv")
+    assert set(table["method"]) == {"ppo", "lqr"} and set(table["seeds"]) == {2}
+
+
+def test_failing_job_is_reported_and_the_others_finish(tmp_path):
+    good = Job("car", "lqr", 0, "smoke", str(tmp_path / "good"))
+    bad = Job("car", "ppo", 0, "smoke", str(tmp_path / "bad"), {"ppo.num_envs": 0})
+    results = run_sweep([bad, good], tmp_path, workers=2, progress=False)
+    status = {r["out"]: r for r in results}
+    assert status[bad.out]["status"] == "failed"
+    assert "ppo.num_envs must be at least 1" in status[bad.out]["error"]
+    assert status[good.out]["status"] == "done"
+    saved = json.loads((tmp_path / "sweep.json").read_text())
+    assert [r["status"] for r in saved["results"]] == ["failed", "done"]
+
+
+@pytest.mark.slow
+def test_ray_backend_runs_the_tiny_sweep(tmp_path):
+    ray = pytest.importorskip("ray")
+    jobs = _tiny(tmp_path)[:4]
+    results = run_sweep(jobs, tmp_path / "sweep", backend="ray", workers=2, progress=False)
+    assert [r["status"] for r in results] == ["done"] * 4
+    assert not ray.is_initialized()
+
+
+def test_plan_rejects_unknown_names(tmp_path):
+    with pytest.raises(ValueError, match="unknown method 'sac'"):
+        plan(["car"], ["sac"], range(1), "smoke", tmp_path)
+    with pytest.raises(ValueError, match="unknown system 'boat'"):
+        plan(["boat"], ["ppo"], range(1), "smoke", tmp_path)
+    jobs = plan(["car"], ["cac-no-entropy"], range(3), "quick", tmp_path)
+    assert [j.seed for j in jobs] == [0, 1, 2]
+    assert jobs[0].out.endswith("runs/car/cac-no-entropy/seed0")
+
+
+def _fake_run(root, method, system, seed, mauc, ms, entropy=True):
+    run = root / f"{system}-{method}-{seed}"
+    (run / "test").mkdir(parents=True)
+    config = {
+        "system": system,
+        "algo": "cac" if method.startswith("cac") else method,
+        "seed": seed,
+        "preset": "quick",
+        "total_steps": 1000,
+        "cac": {"cmg_entropy": entropy},
+    }
+    (run / "config.json").write_text(json.dumps(config))
+    summary = {"mauc_mean": mauc, "inference_ms": ms, "env_steps": 1000}
+    (run / "summary.json").write_text(json.dumps(summary))
+    episodes = pd.DataFrame({"episode": [0], "reference": [0], "initial_error": [0]})
+    episodes.to_csv(run / "test" / "episodes.csv", index=False)
+    steps = pd.DataFrame(
+        {
+            "episode": [0, 0, 0],
+            "step": [0, 1, 2],
+            "time": [0.0, 0.1, 0.2],
+            "norm_error": [1.0, 0.5 * mauc, 0.25],
+            "x_p_x": [0.0, 1.0, 2.0],
+            "xref_p_x": [0.0, 1.0, 2.0],
+            "x_p_y": [0.1, 0.1, 0.0],
+            "xref_p_y": [0.0, 0.0, 0.0],
+        }
+    )
+    steps.to_csv(run / "test" / "steps.csv", index=False)
+
+
+def test_report_numbers_equal_a_hand_computation(tmp_path):
+    maucs = [1.0, 2.0, 3.0, 10.0]
+    for seed, value in enumerate(maucs):
+        _fake_run(tmp_path / "runs", "cac", "car", seed, value, 0.05 + seed * 0.01)
+        _fake_run(tmp_path / "runs", "cac-no-entropy", "car", seed, value + 1, 0.07, False)
+    runs, unfinished = find_runs(tmp_path / "runs")
+    assert len(runs) == 8 and not unfinished
+    table = table1(runs).set_index("method")
+    row = table.loc["cac"]
+    # mean 4, s = √(((−3)² + (−2)² + (−1)² + 6²)/3) = √(50/3); half-width 1.96·s/√4.
+    assert row["mauc_mean"] == pytest.approx(4.0)
+    assert row["mauc_ci95"] == pytest.approx(1.96 * np.sqrt(50 / 3) / 2)
+    # IQM of 4 values drops one each side: mean(2, 3).
+    assert row["mauc_iqm"] == pytest.approx(2.5)
+    assert row["inference_ms"] == pytest.approx(0.065)
+    assert table.loc["cac-no-entropy", "mauc_mean"] == pytest.approx(5.0)
+    assert interquartile_mean(np.array([5.0])) == 5.0
+    low, high = bootstrap_ci(np.array([1.0, 2.0, 3.0, 10.0]))
+    assert 1.0 <= low <= 2.5 <= high <= 10.0
+    built = build_report(tmp_path / "runs", tmp_path / "report")
+    assert built["runs"] == 8
+    md = (tmp_path / "report" / "table1.md").read_text()
+    assert "| cac | 4.00 ± 4" in md and "cac-no-entropy" in md
+    curves = pd.read_csv(tmp_path / "report" / "figure2_curves.csv")
+    assert set(curves["method"]) == {"cac", "cac-no-entropy"}
+
+
+def test_report_without_runs_is_an_error(tmp_path, capsys):
+    assert main(["report", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
+    assert "no finished runs" in capsys.readouterr().err

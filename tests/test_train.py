@@ -142,3 +142,9 @@ def test_lqr_run_directory_works_with_eval(tmp_path, capsys):
     assert summary["env_steps"] > 0
     assert main(["eval", str(out), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["mauc_mean"] == summary["mauc_mean"]
+
+
+def test_tensorboard_events_when_installed(tmp_path):
+    pytest.importorskip("tensorboard")
+    _train(tmp_path, "run", "ppo").train()
+    assert any((tmp_path / "run" / "tensorboard").iterdir())

@@ -136,6 +136,7 @@ class Trainer:
             if config.algo in MODEL_BASED:
                 self._pretrain_dynamics(seeds["dynamics"])
             self.env.reset(seeds["env"] % 2**32)
+        self._tensorboard = self._open_tensorboard()
 
     def _check_out_dir(self, resume: bool) -> None:
         existing = self.out / "config.json"
@@ -280,10 +281,14 @@ class Trainer:
                 done_now += 1
                 bar.update(per_update)
                 post = {"steps/s": f"{s.env_steps / max(s.wall_seconds, 1e-9):.3g}"}
-                if np.isfinite(s.best_mauc):
-                    post["best val MAUC"] = f"{s.best_mauc:.3f}"
+                validated = [r["validation_mauc"] for r in s.rows if "validation_mauc" in r]
+                if validated:
+                    post["val MAUC"] = f"{validated[-1]:.3f}"
+                    post["best"] = f"{s.best_mauc:.3f}"
                 bar.set_postfix(post)
         bar.close()
+        if self._tensorboard is not None:
+            self._tensorboard.close()
         if s.iteration == 0 or s.best_iteration < 0:
             raise ValueError(
                 f"total_steps {c.total_steps} leaves no PPO update "
@@ -313,6 +318,21 @@ class Trainer:
     def _write_metrics(self) -> None:
         frame = pd.DataFrame(self.state.rows)
         atomic_write(self.out / "metrics.csv", lambda p: frame.to_csv(p, index=False))
+        if self._tensorboard is not None:
+            row = self.state.rows[-1]
+            for name, value in row.items():
+                if name not in ("iteration", "env_steps"):
+                    self._tensorboard.add_scalar(name, value, row["env_steps"])
+            self._tensorboard.flush()
+
+    def _open_tensorboard(self):
+        """A TensorBoard writer when the ``tensorboard`` package is installed, else None."""
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:
+            return None
+        # purge_step drops events a killed run wrote after its last checkpoint.
+        return SummaryWriter(str(self.out / "tensorboard"), purge_step=self.state.env_steps)
 
     def _save_best(self) -> None:
         extra = {"iteration": self.state.iteration, "validation_mauc": self.state.best_mauc}

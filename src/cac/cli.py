@@ -223,8 +223,10 @@ def _summary_line(summary: dict[str, object]) -> str:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from cac.algos.train import evaluate_run
+    from cac.eval.perturb import parse_perturbation
 
-    summary = evaluate_run(args.run, args.bank)
+    perturbation = parse_perturbation(args.perturb) if args.perturb else None
+    summary = evaluate_run(args.run, args.bank, perturbation=perturbation)
     summary["run"] = str(args.run)
     if args.json:
         _print_json(summary)
@@ -266,6 +268,19 @@ def _names(text: str) -> list[str]:
     if not names:
         raise ValueError("give at least one name (comma-separated)")
     return names
+
+
+def cmd_robustness(args: argparse.Namespace) -> int:
+    from cac.eval.robustness import robustness_sweep
+
+    levels = [float(v) for v in _names(args.levels)]
+    result = robustness_sweep(args.runs, args.vary, levels, args.out, args.base or "")
+    if args.json:
+        _print_json(result)
+    else:
+        print(result["table"])
+        print(f"wrote {', '.join(result['files'])}")
+    return 0
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -368,6 +383,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("eval", help="evaluate a run's best policy on a bank")
     p.add_argument("run", help="run directory written by cac train")
     p.add_argument("--bank", choices=SPLITS, default="test")
+    p.add_argument(
+        "--perturb",
+        metavar="SPEC",
+        help="perturb the plant, e.g. disturbance=0.1,kind=sinusoid,mass=1.2,noise=0.05,delay=2",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_eval)
 
@@ -389,6 +409,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("robustness", help="MAUC against perturbation level for several runs")
+    p.add_argument("runs", nargs="+", help="run directories")
+    p.add_argument("--out", required=True, help="directory for the table and the figure")
+    p.add_argument(
+        "--vary",
+        required=True,
+        help="disturbance, noise, delay, or a constant as param:NAME (levels are factors)",
+    )
+    p.add_argument("--levels", required=True, help="comma-separated levels, e.g. 0,0.1,0.2")
+    p.add_argument("--base", help="perturbation held fixed at every level, e.g. kind=sinusoid")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_robustness)
 
     p = sub.add_parser("report", help="Table 1 and Figures 2 and 6 from run directories")
     p.add_argument("runs", help="a sweep directory (or any directory holding runs)")

@@ -18,6 +18,7 @@ checkpoint and, because every random draw comes from a saved generator, reaches 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Callable
@@ -46,6 +47,7 @@ from cac.control.sdlqr import SDLQRController, fit_sdc, load_sdc, save_sdc
 from cac.eval.banks import make_bank
 from cac.eval.controllers import Controller
 from cac.eval.harness import evaluate
+from cac.eval.perturb import Perturbation, perturb
 from cac.io import atomic_write, write_json
 from cac.models.c3m import C3MController, C3MNetConfig, load_c3m, save_c3m
 from cac.models.dynamics import LearnedSystem
@@ -514,8 +516,17 @@ def load_run_config(run_dir: str | Path) -> TrainConfig:
     return from_dict(TrainConfig, json.loads(path.read_text()))
 
 
-def evaluate_run(run_dir: str | Path, bank: str = "test", write: bool = False) -> dict[str, Any]:
-    """MAUC mean and 95% CI of a run's best policy on ``bank``, and its inference time."""
+def evaluate_run(
+    run_dir: str | Path,
+    bank: str = "test",
+    write: bool = False,
+    perturbation: Perturbation | None = None,
+) -> dict[str, Any]:
+    """MAUC mean and 95% CI of a run's controller on ``bank``, and its inference time.
+
+    With ``perturbation`` the plant (not the reference, not the controller's model) is
+    perturbed; see :mod:`cac.eval.perturb`.
+    """
     from cac.eval.harness import bank_env, save_evaluation
     from cac.eval.plots import plot_tracking
     from cac.eval.timing import inference_time_ms
@@ -525,7 +536,9 @@ def evaluate_run(run_dir: str | Path, bank: str = "test", write: bool = False) -
     system = make_system(config.system)
     controller = make_run_controller(run_dir, config)
     eval_bank = make_bank(system, bank)
-    result = evaluate(system, controller, eval_bank)
+    p = perturbation or Perturbation()
+    plant, acting = perturb(system, controller, p)
+    result = evaluate(plant, acting, eval_bank)
     summary = {
         "system": config.system,
         "algo": config.algo,
@@ -538,6 +551,8 @@ def evaluate_run(run_dir: str | Path, bank: str = "test", write: bool = False) -
         "terminated_fraction": float(result.episodes["terminated"].mean()),
         "inference_ms": inference_time_ms(controller, bank_env(system, eval_bank)[1]),
     }
+    if not p.is_nominal:
+        summary["perturbation"] = dataclasses.asdict(p)
     if isinstance(controller, (LQRController, SDLQRController)):
         # Riccati solves without a stabilising solution during the evaluation (kept visible).
         summary["riccati_fallbacks"] = controller.fallbacks

@@ -1,0 +1,101 @@
+"""MAUC against the level of one perturbation, for several runs side by side."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from cac.eval.metrics import mean_ci95
+from cac.eval.perturb import parse_perturbation
+from cac.io import atomic_write, write_text
+
+
+def _spec(vary: str, level: float, base: str) -> str:
+    if vary in ("disturbance", "noise"):
+        entry = f"{vary}={level}"
+    elif vary == "delay":
+        if level != int(level) or level < 0:
+            raise ValueError(f"delay levels are whole steps, got {level}")
+        entry = f"delay={int(level)}"
+    elif vary.startswith("param:") and vary[6:]:
+        entry = f"{vary[6:]}={level}"
+    else:
+        raise ValueError(f"--vary takes disturbance, noise, delay or param:NAME, got {vary!r}")
+    return f"{base},{entry}" if base else entry
+
+
+def robustness_sweep(
+    runs: list[str], vary: str, levels: list[float], out: str | Path, base: str = ""
+) -> dict[str, Any]:
+    """Evaluate every run at every level; write robustness.{csv,md,png} to ``out``."""
+    from cac.algos.config import to_dict
+    from cac.algos.train import evaluate_run, load_run_config
+    from cac.experiments.report import method_of
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for run in runs:
+        config = load_run_config(run)
+        method = method_of(to_dict(config))
+        for level in levels:
+            spec = _spec(vary, level, base)
+            nominal = vary.startswith("param:") and level == 1.0 and not base
+            perturbation = None if nominal else parse_perturbation(spec)
+            summary = evaluate_run(run, "test", perturbation=perturbation)
+            rows.append(
+                {
+                    "run": str(run),
+                    "method": method,
+                    "system": config.system,
+                    "seed": config.seed,
+                    "vary": vary,
+                    "level": level,
+                    "perturbation": spec,
+                    "mauc": summary["mauc_mean"],
+                    "mauc_ci95": summary["mauc_ci95"],
+                    "terminated_fraction": summary["terminated_fraction"],
+                }
+            )
+    frame = pd.DataFrame(rows)
+    atomic_write(out / "robustness.csv", lambda p: frame.to_csv(p, index=False))
+    lines = [f"MAUC on the test bank against {vary} (mean ± 95% CI over runs of each method)", ""]
+    header = "| system | method | runs | " + " | ".join(f"{lv:g}" for lv in levels) + " |"
+    lines += [header, "|---|---|---:|" + "---:|" * len(levels)]
+    for (system, method), group in frame.groupby(["system", "method"], sort=False):
+        cells = []
+        for level in levels:
+            mean, half = mean_ci95(group[group["level"] == level]["mauc"].to_numpy())
+            cells.append(f"{mean:.2f}" + (f" ± {half:.2f}" if half is not None else ""))
+        runs_n = group["run"].nunique()
+        lines.append(f"| {system} | {method} | {runs_n} | " + " | ".join(cells) + " |")
+    table = "\n".join(lines)
+    write_text(out / "robustness.md", table + "\n")
+    _plot(frame, vary, out / "robustness.png")
+    files = [str(out / n) for n in ("robustness.csv", "robustness.md", "robustness.png")]
+    return {"table": table, "files": files, "rows": rows}
+
+
+def _plot(frame: pd.DataFrame, vary: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    systems = list(dict.fromkeys(frame["system"]))
+    fig, axes = plt.subplots(1, len(systems), figsize=(4.5 * len(systems), 3.5), squeeze=False)
+    for ax, system in zip(axes[0], systems, strict=True):
+        sub = frame[frame["system"] == system]
+        for method, group in sub.groupby("method", sort=False):
+            stats = group.groupby("level")["mauc"].mean()
+            ax.plot(stats.index, stats.to_numpy(), "o-", label=method)
+        ax.set_title(system)
+        ax.set_xlabel(vary)
+        ax.set_ylabel("MAUC (test bank)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    atomic_write(path, lambda p: fig.savefig(p, format="png", dpi=150))
+    plt.close(fig)

@@ -1,0 +1,112 @@
+import pytest
+import torch
+
+from cac.eval.banks import make_bank
+from cac.eval.controllers import OpenLoop
+from cac.eval.harness import evaluate, rollout
+from cac.eval.perturb import DisturbedSystem, Perturbation, parse_perturbation, perturb
+from cac.systems import make_system
+
+
+class Feedback:
+    """A fixed linear feedback δu = −0.5·(v-like coordinates) so perturbations matter."""
+
+    def __init__(self, system):
+        self.system = system
+
+    def __call__(self, obs):
+        e = self.system.state_error(obs.x, obs.x_ref)
+        return -0.5 * e[:, -self.system.m :]
+
+
+def _bank(system):
+    return make_bank(system, "test", references=3, errors=2)
+
+
+def test_zero_perturbation_reproduces_the_nominal_mauc_exactly():
+    pvtol = make_system("pvtol")
+    bank = _bank(pvtol)
+    nominal = evaluate(pvtol, Feedback(pvtol), bank).episodes["mauc"]
+    for spec in ("disturbance=0", "noise=0,delay=0", "mass=1.0"):
+        plant, controller = perturb(pvtol, Feedback(pvtol), parse_perturbation(spec))
+        again = evaluate(plant, controller, bank).episodes["mauc"]
+        assert again.tolist() == nominal.tolist(), spec
+
+
+@pytest.mark.parametrize("kind", ["uniform", "sinusoid"])
+def test_disturbance_bound_is_respected(kind):
+    car = make_system("car")
+    plant = DisturbedSystem(car, 0.3, kind, seed=0)
+    x = torch.rand(64, 4) + torch.tensor([0, 0, 0, 1.0])
+    u = torch.zeros(64, 2)
+    diffs = torch.stack([plant.xdot(x, u) - car.xdot(x, u) for _ in range(100)])
+    assert diffs.abs().max() <= 0.3 + 1e-6
+    assert diffs.abs().max() > 0.25  # the bound is actually used
+    torch.testing.assert_close(plant.f(x), car.f(x))
+
+
+def test_disturbance_and_mismatch_change_the_outcome():
+    pvtol = make_system("pvtol")
+    bank = _bank(pvtol)
+    nominal = evaluate(pvtol, Feedback(pvtol), bank).mauc_mean
+    for spec in ("disturbance=0.5", "mass=1.3", "noise=0.2"):
+        plant, controller = perturb(pvtol, Feedback(pvtol), parse_perturbation(spec))
+        assert evaluate(plant, controller, bank).mauc_mean != nominal, spec
+
+
+def test_delay_shifts_the_applied_control_by_k_steps():
+    car = make_system("car")
+    bank = _bank(car)
+
+    class Ramp:
+        def __init__(self):
+            self.k = 0
+
+        def __call__(self, obs):
+            self.k += 1
+            return torch.full((obs.x.shape[0], 2), 0.01 * self.k)
+
+    base = rollout(car, Ramp(), bank)
+    plant, delayed = perturb(car, Ramp(), Perturbation(delay=3))
+    late = rollout(plant, delayed, bank)
+    u_ref = bank.references.u[bank.ref_index, :10]
+    torch.testing.assert_close(late.u[:, :3], torch.clamp(u_ref[:, :3], car.u_min, car.u_max))
+    torch.testing.assert_close(late.u[:, 3:10] - u_ref[:, 3:10], base.u[:, :7] - u_ref[:, :7])
+
+
+def test_perturbation_errors_are_clear():
+    car, pvtol = make_system("car"), make_system("pvtol")
+    with pytest.raises(ValueError, match="pvtol has no constant c1; its constants are"):
+        perturb(pvtol, OpenLoop(2), parse_perturbation("c1=1.1"))
+    with pytest.raises(ValueError, match="car has no constant mass"):
+        perturb(car, OpenLoop(2), parse_perturbation("mass=2"))
+    with pytest.raises(ValueError, match="unknown disturbance kind"):
+        parse_perturbation("disturbance=0.1,kind=gusts")
+    with pytest.raises(ValueError, match="needs a number"):
+        parse_perturbation("noise=lots")
+    with pytest.raises(ValueError, match="key=value"):
+        parse_perturbation("delay")
+    with pytest.raises(ValueError, match="non-negative"):
+        Perturbation(disturbance=-1)
+
+
+def test_eval_perturb_and_robustness_commands(tmp_path, capsys):
+    import json
+
+    from cac.cli import main
+
+    run = tmp_path / "run"
+    argv = ["train", "--system", "car", "--algo", "ppo", "--preset", "smoke", "--out", str(run)]
+    assert main([*argv, "--json"]) == 0
+    nominal = json.loads(capsys.readouterr().out)["mauc_mean"]
+    assert main(["eval", str(run), "--perturb", "disturbance=0.5,kind=sinusoid", "--json"]) == 0
+    perturbed = json.loads(capsys.readouterr().out)
+    assert perturbed["perturbation"]["kind"] == "sinusoid" and perturbed["mauc_mean"] != nominal
+    out = tmp_path / "rob"
+    rob = ["robustness", str(run), "--vary", "delay", "--levels", "0,2", "--out", str(out)]
+    assert main([*rob, "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["rows"]
+    assert [r["level"] for r in rows] == [0.0, 2.0] and rows[0]["mauc"] == nominal
+    assert {p.name for p in out.iterdir()} == {"robustness.csv", "robustness.md", "robustness.png"}
+    assert main(["robustness", str(run), "--vary", "wind", "--levels", "1", "--out", str(out)]) == 2
+    assert "--vary takes" in capsys.readouterr().err

@@ -283,6 +283,18 @@ def cmd_robustness(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from cac.deploy.export import export_run
+
+    result = export_run(args.run, args.out, args.format)
+    if args.json:
+        _print_json(result)
+    else:
+        what = f"{result['system']}, {result['algo']}"
+        print(f"wrote {result['model']} and {result['metadata']} ({what})")
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from cac.experiments.report import build_report
 
@@ -422,6 +434,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--base", help="perturbation held fixed at every level, e.g. kind=sinusoid")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_robustness)
+
+    p = sub.add_parser("export", help="export a run's controller as ONNX + metadata JSON")
+    p.add_argument("run", help="run directory of a learned controller (cac, ppo, c3m)")
+    p.add_argument("--format", default="onnx", choices=["onnx"])
+    p.add_argument("--out", required=True, help="the .onnx file (metadata goes to FILE.json)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("report", help="Table 1 and Figures 2 and 6 from run directories")
     p.add_argument("runs", help="a sweep directory (or any directory holding runs)")

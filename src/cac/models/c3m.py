@@ -20,7 +20,7 @@ from cac.models.mlp import mlp
 from cac.models.policy import ObservationEncoder
 from cac.sim.tracking import Observation
 from cac.systems import make_system
-from cac.systems.base import ControlAffineSystem, wrapped_difference
+from cac.systems.base import ControlAffineSystem
 
 
 @dataclass(frozen=True)
@@ -57,7 +57,7 @@ class C3MController(nn.Module):
         states = torch.cat(
             ((x - enc.x_center) / enc.x_scale, (x_ref - enc.x_center) / enc.x_scale), -1
         )
-        e = wrapped_difference(x, x_ref, enc.wrapped) if enc.wrapped.any() else x - x_ref
+        e = enc.error(x, x_ref)
         w1 = self.w1(states).reshape(-1, self.c, self.n)
         w2 = self.w2(states).reshape(-1, self.m, self.c)
         hidden = torch.tanh(torch.einsum("ncj,nj->nc", w1, e / enc.e_scale))

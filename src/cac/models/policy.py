@@ -40,10 +40,16 @@ class ObservationEncoder(nn.Module):
         self.register_buffer("u_center", ((system.u_max + system.u_min) / 2).float())
         self.register_buffer("u_scale", ((system.u_max - system.u_min) / 2).float())
         self.register_buffer("wrapped", system.wrapped_mask.clone())
+        # A Python flag, fixed at construction, keeps the graph static (tracing, export).
+        self.has_wrapped = bool(system.wrapped_mask.any())
         self.features = 3 * system.n + system.m + 1
 
+    def error(self, x: Tensor, x_ref: Tensor) -> Tensor:
+        """e = x − x* with wrapped angles in (−π, π]."""
+        return wrapped_difference(x, x_ref, self.wrapped) if self.has_wrapped else x - x_ref
+
     def forward(self, x: Tensor, x_ref: Tensor, u_ref: Tensor, t: Tensor) -> Tensor:
-        e = wrapped_difference(x, x_ref, self.wrapped) if self.wrapped.any() else x - x_ref
+        e = self.error(x, x_ref)
         return torch.cat(
             (
                 (x - self.x_center) / self.x_scale,

@@ -1,0 +1,110 @@
+"""Export a trained run's controller as one ONNX graph plus a metadata JSON.
+
+The graph takes (x, x_ref, u_ref, t) for a batch of states (B may be 1) and returns the
+*applied* control u = clip_U(u* + δu), with the policy's normalisation inside it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from cac.deploy.units import UNITS
+from cac.io import atomic_write, write_json
+
+METADATA_FORMAT = "cac-onnx-controller-1"
+INPUTS = ("x", "x_ref", "u_ref", "t")
+
+
+class AppliedControl(nn.Module):
+    """u = clip_U(u* + δu(x, x*, u*, t)) around a policy's deterministic mean."""
+
+    def __init__(self, policy: nn.Module, u_min: Tensor, u_max: Tensor) -> None:
+        super().__init__()
+        self.policy = policy
+        self.register_buffer("u_min", u_min.float())
+        self.register_buffer("u_max", u_max.float())
+
+    def forward(self, x: Tensor, x_ref: Tensor, u_ref: Tensor, t: Tensor) -> Tensor:
+        return torch.clamp(u_ref + self.policy.mean(x, x_ref, u_ref, t), self.u_min, self.u_max)
+
+
+def metadata_path(model_path: str | Path) -> Path:
+    """Where the metadata of an exported graph lives: next to it, with ``.json`` appended."""
+    return Path(str(model_path) + ".json")
+
+
+def export_run(run_dir: str | Path, out: str | Path, fmt: str = "onnx") -> dict[str, Any]:
+    """Write ``out`` (the ONNX graph) and ``out.json`` (metadata) for the run's policy."""
+    import cac
+    from cac.algos.config import LEARNED
+    from cac.algos.train import load_run_config
+    from cac.models.c3m import load_c3m
+    from cac.models.policy import load_policy
+    from cac.systems import make_system
+
+    if fmt != "onnx":
+        raise ValueError(f"unknown export format {fmt!r}; the only one is onnx")
+    run_dir, out = Path(run_dir), Path(out)
+    config = load_run_config(run_dir)
+    if config.algo not in LEARNED:
+        raise ValueError(
+            f"{run_dir} is a {config.algo} run: it has no policy network to export "
+            "(its controller solves a Riccati equation every step)"
+        )
+    policy_path = run_dir / "policy.pt"
+    if not policy_path.is_file():
+        raise ValueError(f"{run_dir} has no policy to export (policy.pt missing)")
+    policy = load_c3m(policy_path) if config.algo == "c3m" else load_policy(policy_path)
+    system = make_system(config.system)
+    model = AppliedControl(policy, system.u_min, system.u_max).eval()
+    n, m = system.n, system.m
+    example = (torch.zeros(1, n), torch.zeros(1, n), torch.zeros(1, m), torch.zeros(1, 1))
+    out.parent.mkdir(parents=True, exist_ok=True)
+
+    batch = torch.export.Dim("batch", min=1)
+
+    # The exporter reports its progress on stdout; keep stdout for the command's output.
+    with contextlib.redirect_stdout(sys.stderr):
+        program = torch.onnx.export(
+            model,
+            example,
+            input_names=list(INPUTS),
+            output_names=["u"],
+            dynamic_shapes={name: {0: batch} for name in INPUTS},
+            dynamo=True,
+            verbose=False,
+        )
+
+    atomic_write(out, lambda path: program.save(str(path)))
+    state_units, control_units = UNITS[system.name]
+    spec = system.spec
+    metadata = {
+        "format": METADATA_FORMAT,
+        "system": system.name,
+        "algo": config.algo,
+        "seed": config.seed,
+        "state": [
+            {"name": a, "unit": b} for a, b in zip(spec.state_names, state_units, strict=True)
+        ],
+        "control": [
+            {"name": a, "unit": b} for a, b in zip(spec.control_names, control_units, strict=True)
+        ],
+        "x_bounds": [list(spec.x_bounds[0]), list(spec.x_bounds[1])],
+        "u_bounds": [list(spec.u_bounds[0]), list(spec.u_bounds[1])],
+        "wrapped_state": list(spec.wrapped_idx),
+        "dt": spec.dt,
+        "max_steps": spec.steps,
+        "inputs": {"x": n, "x_ref": n, "u_ref": m, "t": 1},
+        "t": "k / max_steps, the normalised step index of the reference point",
+        "output": "u = clip_U(u_ref + delta_u): the applied control",
+        "cac_version": cac.__version__,
+        "torch_version": torch.__version__,
+    }
+    write_json(metadata_path(out), metadata)
+    return {"model": str(out), "metadata": str(metadata_path(out)), **metadata}

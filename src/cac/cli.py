@@ -295,6 +295,32 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_reference(args: argparse.Namespace) -> int:
+    import torch
+
+    from cac.eval.banks import make_bank
+    from cac.ros2.reference import ReferenceFile, save_reference
+    from cac.sim.references import pattern_references
+    from cac.systems import make_system
+
+    system = make_system(args.system)
+    if args.pattern:
+        refs = pattern_references(system, args.pattern, 1, torch.Generator().manual_seed(args.seed))
+        index = 0
+    else:
+        refs = make_bank(system, args.bank).references
+        index = args.index
+        if not 0 <= index < refs.size:
+            raise ValueError(f"--index must lie in [0, {refs.size}), got {index}")
+    length = int(refs.length[index])
+    ref = ReferenceFile(
+        system.name, system.dt, refs.x[index, : length + 1].numpy(), refs.u[index, :length].numpy()
+    )
+    path = save_reference(args.out, ref)
+    print(f"wrote {path}: {length} steps of {system.name} (dt {system.dt} s)")
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from cac.experiments.report import build_report
 
@@ -441,6 +467,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="the .onnx file (metadata goes to FILE.json)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("reference", help="write a reference trajectory (NPZ or CSV) to deploy")
+    p.add_argument("--system", required=True)
+    p.add_argument("--out", required=True, help=".npz, or any other name for CSV")
+    p.add_argument("--bank", choices=SPLITS, default="test", help="take a bank reference")
+    p.add_argument("--index", type=int, default=0, help="which reference of the bank")
+    p.add_argument("--pattern", help="TurtleBot hand-made pattern: sine, sine-speed, square, ...")
+    p.add_argument("--seed", type=_seed, default=0, help="start state of a pattern reference")
+    p.set_defaults(func=cmd_reference)
 
     p = sub.add_parser("report", help="Table 1 and Figures 2 and 6 from run directories")
     p.add_argument("runs", help="a sweep directory (or any directory holding runs)")

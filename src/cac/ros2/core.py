@@ -1,0 +1,82 @@
+"""The tracking logic of the ROS 2 node, free of ROS: odometry in, velocity command out."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cac.ros2.reference import ReferenceFile
+
+ControlFn = Callable[[np.ndarray, np.ndarray, np.ndarray, float], np.ndarray]
+"""(x, x*, u*, t) → applied u, e.g. :meth:`cac.deploy.OnnxController.control`."""
+
+
+def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
+    """Heading (rad) of a unit quaternion, in [0, 2π) as TurtleBot's θ."""
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)) % (2 * math.pi)
+
+
+@dataclass
+class TrackingCore:
+    """Follow ``reference`` with ``control``; one :meth:`tick` per control period dt.
+
+    The reference starts at the first tick with fresh odometry. A tick publishes zero velocity
+    when odometry is older than ``odom_timeout`` seconds (or missing), after the reference has
+    ended, and on :meth:`shutdown`; otherwise the controller's u clamped to [u_min, u_max].
+    """
+
+    control: ControlFn
+    reference: ReferenceFile
+    u_min: np.ndarray
+    u_max: np.ndarray
+    odom_timeout: float = 0.5
+    clock: Callable[[], float] = time.monotonic
+    x: np.ndarray | None = None
+    odom_time: float | None = None
+    k: int = 0
+    started: bool = False
+    log: list[dict[str, float]] = field(default_factory=list)
+
+    def on_odometry(self, p_x: float, p_y: float, theta: float) -> None:
+        """Latest pose estimate (TurtleBot3 state x = [p_x, p_y, θ])."""
+        self.x = np.array([p_x, p_y, theta % (2 * math.pi)], dtype=np.float64)
+        self.odom_time = self.clock()
+
+    def stale(self) -> bool:
+        return self.odom_time is None or self.clock() - self.odom_time > self.odom_timeout
+
+    def tick(self) -> np.ndarray:
+        """The command for this period: (m,)."""
+        zero = np.zeros_like(self.u_min)
+        if self.stale():
+            self._record(zero, "stale odometry")
+            return zero
+        self.started = True
+        if self.k >= self.reference.steps:
+            self._record(zero, "reference finished")
+            return zero
+        x_ref, u_ref = self.reference.x[self.k], self.reference.u[self.k]
+        start = time.perf_counter()
+        u = np.asarray(self.control(self.x, x_ref, u_ref, self.k / self.reference.steps))
+        latency = time.perf_counter() - start
+        u = np.clip(u, self.u_min, self.u_max)
+        self._record(u, "tracking", x_ref, u_ref, latency)
+        self.k += 1
+        return u
+
+    def shutdown(self) -> np.ndarray:
+        zero = np.zeros_like(self.u_min)
+        self._record(zero, "shutdown")
+        return zero
+
+    def _record(self, u, status, x_ref=None, u_ref=None, latency=float("nan")) -> None:
+        row: dict[str, float] = {"time": self.clock(), "k": self.k, "status": status}
+        for name, values in (("x", self.x), ("x_ref", x_ref), ("u_ref", u_ref), ("u", u)):
+            if values is not None:
+                row.update({f"{name}{i}": float(v) for i, v in enumerate(values)})
+        row["latency_ms"] = 1e3 * latency
+        self.log.append(row)

@@ -1,0 +1,154 @@
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from cac.cli import main
+from cac.ros2.core import TrackingCore, yaw_from_quaternion
+from cac.ros2.node import TrackingNode
+from cac.ros2.node import main as node_main
+from cac.ros2.reference import ReferenceFile, load_reference, save_reference
+
+
+class FakeClock:
+    def __init__(self):
+        self.now_s = 0.0
+
+    def __call__(self):
+        return self.now_s
+
+
+class Vec:
+    def __init__(self):
+        self.x = self.y = self.z = 0.0
+
+
+class Twist:
+    def __init__(self):
+        self.linear, self.angular = Vec(), Vec()
+
+
+class TwistStamped:
+    def __init__(self):
+        self.header = SimpleNamespace(stamp=None)
+        self.twist = Twist()
+
+
+class FakeNode:
+    def __init__(self):
+        self.published, self.subscriptions, self.timers = [], {}, []
+
+    def create_publisher(self, kind, topic, depth):
+        node = self
+
+        class Publisher:
+            def publish(self, msg):
+                node.published.append((topic, msg))
+
+        return Publisher()
+
+    def create_subscription(self, kind, topic, callback, depth):
+        self.subscriptions[topic] = callback
+
+    def create_timer(self, period, callback):
+        self.timers.append((period, callback))
+
+    def get_clock(self):
+        return SimpleNamespace(now=lambda: SimpleNamespace(to_msg=lambda: "stamp"))
+
+
+MESSAGES = SimpleNamespace(
+    Twist=Twist, TwistStamped=TwistStamped, Odometry=object, PoseStamped=object
+)
+
+
+def _odometry(x, y, yaw):
+    q = SimpleNamespace(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
+    pose = SimpleNamespace(position=SimpleNamespace(x=x, y=y), orientation=q)
+    return SimpleNamespace(pose=SimpleNamespace(pose=pose))
+
+
+def _core(clock, steps=3):
+    ref = ReferenceFile(
+        "turtlebot",
+        0.1,
+        np.tile([-1.5, 1.0, math.pi], (steps + 1, 1)),
+        np.tile([0.11, 0.2], (steps, 1)),
+    )
+
+    def control(x, x_ref, u_ref, t):  # u = u* + K e with a known K
+        return u_ref + np.array([-(x[0] - x_ref[0]), -(x[2] - x_ref[2])])
+
+    return TrackingCore(control, ref, np.array([0.0, -1.82]), np.array([0.22, 1.82]), 0.5, clock)
+
+
+def test_yaw_from_quaternion():
+    assert yaw_from_quaternion(0, 0, math.sin(0.4), math.cos(0.4)) == pytest.approx(0.8)
+    assert yaw_from_quaternion(0, 0, math.sin(-0.5), math.cos(-0.5)) == pytest.approx(
+        2 * math.pi - 1.0
+    )
+
+
+@pytest.mark.parametrize("stamped", [False, True])
+def test_node_publishes_the_expected_twist_for_known_odometry(stamped):
+    clock, node = FakeClock(), FakeNode()
+    TrackingNode(node, _core(clock), MESSAGES, stamped=stamped, dt=0.1)
+    assert node.timers[0][0] == 0.1
+    node.subscriptions["/odom"](_odometry(-1.45, 1.0, math.pi + 0.1))
+    clock.now_s = 0.1
+    node.timers[0][1]()
+    topic, msg = node.published[-1]
+    twist = msg.twist if stamped else msg
+    assert topic == "/cmd_vel"
+    # v = 0.11 − 0.05 = 0.06; ω = 0.2 − 0.1 = 0.1.
+    assert twist.linear.x == pytest.approx(0.06) and twist.angular.z == pytest.approx(0.1)
+    if stamped:
+        assert msg.header.stamp == "stamp"
+
+
+def test_node_clamps_and_stops_on_stale_odometry_and_shutdown():
+    clock, node = FakeClock(), FakeNode()
+    bound = TrackingNode(node, _core(clock), MESSAGES, dt=0.1)
+    tick = node.timers[0][1]
+    tick()  # no odometry yet
+    assert node.published[-1][1].linear.x == 0.0 and node.published[-1][1].angular.z == 0.0
+    node.subscriptions["/odom"](_odometry(-3.0, 1.0, math.pi))  # far behind: v saturates
+    tick()
+    assert node.published[-1][1].linear.x == pytest.approx(0.22)
+    clock.now_s = 0.6  # older than the 0.5 s timeout
+    tick()
+    assert node.published[-1][1].linear.x == 0.0
+    node.subscriptions["/odom"](_odometry(-1.5, 1.0, math.pi))
+    bound.shutdown()
+    assert node.published[-1][1].linear.x == 0.0 and node.published[-1][1].angular.z == 0.0
+    statuses = [row["status"] for row in bound.core.log]
+    assert statuses == ["stale odometry", "tracking", "stale odometry", "shutdown"]
+
+
+def test_node_stops_when_the_reference_ends():
+    clock, node = FakeClock(), FakeNode()
+    TrackingNode(node, _core(clock, steps=2), MESSAGES, dt=0.1)
+    node.subscriptions["/odom"](_odometry(-1.5, 1.0, math.pi))
+    for _ in range(3):
+        node.timers[0][1]()
+    assert [m.linear.x for _, m in node.published] == [0.11, 0.11, 0.0]
+
+
+@pytest.mark.parametrize("suffix", [".npz", ".csv"])
+def test_reference_files_round_trip(tmp_path, suffix, capsys):
+    out = tmp_path / f"ref{suffix}"
+    assert main(["reference", "--system", "turtlebot", "--out", str(out), "--pattern", "sine"]) == 0
+    ref = load_reference(out)
+    assert ref.system == "turtlebot" and ref.dt == 0.1 and ref.x.shape == (ref.steps + 1, 3)
+    again = tmp_path / f"again{suffix}"
+    save_reference(again, ref)
+    np.testing.assert_allclose(load_reference(again).x, ref.x, rtol=1e-6)
+    (tmp_path / "bad.csv").write_text("nonsense\n")
+    with pytest.raises(ValueError, match="not a cac reference file"):
+        load_reference(tmp_path / "bad.csv")
+
+
+def test_node_main_without_ros_is_a_clear_error(capsys):
+    assert node_main([]) == 2
+    assert "needs ROS 2" in capsys.readouterr().err

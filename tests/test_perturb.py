@@ -110,3 +110,33 @@ def test_eval_perturb_and_robustness_commands(tmp_path, capsys):
     assert {p.name for p in out.iterdir()} == {"robustness.csv", "robustness.md", "robustness.png"}
     assert main(["robustness", str(run), "--vary", "wind", "--levels", "1", "--out", str(out)]) == 2
     assert "--vary takes" in capsys.readouterr().err
+
+
+def test_real_robot_draws_follow_the_stated_distribution():
+    from cac.eval.sim2real import protocol_bank, real_robot
+
+    draws = [real_robot(i) for i in range(50)]
+    factors = [f for d in draws for f in d.params.values()]
+    assert min(factors) >= 0.9 and max(factors) <= 1.1 and max(factors) - min(factors) > 0.1
+    assert {d.delay for d in draws} == {0, 1} and {d.noise for d in draws} == {0.02}
+    assert real_robot(3) == real_robot(3)
+    bank = protocol_bank()
+    assert bank.episodes == 5 and bank.references.size == 1
+
+
+def test_sim2real_command(tmp_path, capsys):
+    import json
+
+    from cac.cli import main
+
+    tb, car = tmp_path / "tb", tmp_path / "car"
+    for system, run in (("turtlebot", tb), ("car", car)):
+        argv = ["train", "--system", system, "--algo", "ppo", "--preset", "smoke"]
+        assert main([*argv, "--out", str(run), "--json"]) == 0
+    capsys.readouterr()
+    out = tmp_path / "s2r"
+    assert main(["sim2real", str(tb), "--out", str(out), "--draws", "2", "--json"]) == 0
+    assert "| ppo | 1 |" in json.loads(capsys.readouterr().out)["table"]
+    assert (out / "sim2real.png").is_file()
+    assert main(["sim2real", str(car), "--out", str(out)]) == 2
+    assert "the protocol is for the turtlebot" in capsys.readouterr().err

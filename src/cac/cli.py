@@ -321,6 +321,18 @@ def cmd_reference(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sim2real(args: argparse.Namespace) -> int:
+    from cac.eval.sim2real import sim_to_real
+
+    result = sim_to_real(args.runs, args.out, args.draws, args.pattern, args.seed)
+    if args.json:
+        _print_json(result)
+    else:
+        print(result["table"])
+        print(f"wrote {', '.join(result['files'])}")
+    return 0
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     from cac.experiments.report import build_report
 
@@ -476,6 +488,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pattern", help="TurtleBot hand-made pattern: sine, sine-speed, square, ...")
     p.add_argument("--seed", type=_seed, default=0, help="start state of a pattern reference")
     p.set_defaults(func=cmd_reference)
+
+    p = sub.add_parser("sim2real", help="TurtleBot3 sim-to-real protocol on drawn real robots")
+    p.add_argument("runs", nargs="+", help="turtlebot run directories (e.g. cac, c3m, ppo)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--draws", type=_positive_int, default=10, help="real-robot draws")
+    p.add_argument("--pattern", default="sine", help="hand-made reference pattern")
+    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_sim2real)
 
     p = sub.add_parser("report", help="Table 1 and Figures 2 and 6 from run directories")
     p.add_argument("runs", help="a sweep directory (or any directory holding runs)")

@@ -68,8 +68,12 @@ def run_job(system: str, algo: str, seed: int, runs: Path) -> dict[str, object]:
     return json.loads(done.stdout)
 
 
-def _num(value: float) -> str:
-    return "–" if not np.isfinite(value) else f"{value:.3g}"
+def _finite(value: float) -> float | None:
+    return float(value) if np.isfinite(value) else None
+
+
+def _num(value: float | None) -> str:
+    return "–" if value is None else f"{value:.3g}"
 
 
 def time_to(run_dir: Path, target: float) -> float | None:
@@ -120,7 +124,7 @@ def main() -> None:
             "mauc_mean": mean,
             "mauc_ci95": half,
             "paper": paper,
-            "env_steps_per_s": float(group["env_steps_per_s"].astype(float).mean()),
+            "env_steps_per_s": _finite(group["env_steps_per_s"].astype(float).mean()),
             "wall_seconds": float(group["wall_seconds"].mean()),
             "inference_ms": float(group["inference_ms"].median()),
         }

@@ -20,6 +20,8 @@ from cac.io import atomic_write, write_text
 
 METHOD_ORDER = ("cac", "cac-no-entropy", "c3m", "ppo", "sd-lqr", "lqr")
 SYSTEM_ORDER = ("car", "pvtol", "neurallander", "quadrotor", "turtlebot")
+COLOURS = dict(zip(METHOD_ORDER, ("C0", "C0", "C2", "C3", "C4", "C5"), strict=True))
+"""One colour per method in every panel (the ablation shares CAC's, dashed)."""
 
 
 @dataclass(frozen=True)
@@ -234,19 +236,16 @@ def figure2(curves: pd.DataFrame, out: Path) -> list[Path]:
             stats = m.groupby("time")["norm_error"].agg(["mean", "std", "count"]).reset_index()
             half = 1.96 * stats["std"].fillna(0) / np.sqrt(stats["count"])
             style = "--" if method == "cac-no-entropy" else "-"
-            (line,) = ax.plot(stats["time"], stats["mean"], style, label=method)
+            colour = COLOURS.get(method, "C7")
+            ax.plot(stats["time"], stats["mean"], style, color=colour, label=method)
             ax.fill_between(
-                stats["time"],
-                stats["mean"] - half,
-                stats["mean"] + half,
-                alpha=0.2,
-                color=line.get_color(),
+                stats["time"], stats["mean"] - half, stats["mean"] + half, alpha=0.2, color=colour
             )
         ax.set_title(system)
         ax.set_xlabel("time (s)")
         ax.set_ylabel("normalised tracking error")
         ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
+        ax.legend(fontsize=7)
     fig.tight_layout()
     return _save_figure(fig, out, "figure2_tracking_error")
 
@@ -275,7 +274,15 @@ def figure6(runs: list[RunRecord], out: Path) -> list[Path]:
             if not drawn_reference:
                 ax.plot(steps[f"xref_{a}"], steps[f"xref_{b}"], "k--", lw=2, label="reference")
                 drawn_reference = True
-            ax.plot(steps[f"x_{a}"], steps[f"x_{b}"], label=f"{method} (seed {r.seed})")
+            style = "--" if method == "cac-no-entropy" else "-"
+            colour = COLOURS.get(method, "C7")
+            ax.plot(
+                steps[f"x_{a}"],
+                steps[f"x_{b}"],
+                style,
+                color=colour,
+                label=f"{method} (seed {r.seed})",
+            )
         ax.set_title(system)
         ax.set_xlabel(a)
         ax.set_ylabel(b)

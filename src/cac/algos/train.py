@@ -42,6 +42,7 @@ from cac.certificates.ccm import closed_loop
 from cac.certificates.losses import ccm_loss
 from cac.certificates.metric import MetricGenerator, save_metric
 from cac.certificates.rewards import MetricReward, metric_reward_from, tracking_reward
+from cac.checkpoints import load_payload, save_payload
 from cac.control.lqr import LQRController
 from cac.control.sdlqr import SDLQRController, fit_sdc, load_sdc, save_sdc
 from cac.eval.banks import make_bank
@@ -59,7 +60,6 @@ from cac.sim.tracking import TrackingEnv
 from cac.systems import make_system
 
 CHECKPOINT_KIND = "cac-run-checkpoint"
-BEST_KIND = "cac-run-best"
 
 
 def _streams(seed: int) -> dict[str, int]:
@@ -348,7 +348,6 @@ class Trainer:
     def _save_checkpoint(self) -> None:
         s = self.state
         payload = {
-            "kind": CHECKPOINT_KIND,
             "config": to_dict(self.config),
             "run": {
                 "iteration": s.iteration,
@@ -370,7 +369,7 @@ class Trainer:
             payload["cmg"] = self.cmg.state_dict()
         if self.config.algo == "cac":
             payload["cmg_optimiser"] = self.cmg_optimiser.state_dict()
-        atomic_write(self.out / "checkpoint.pt", lambda p: torch.save(payload, p))
+        save_payload(self.out / "checkpoint.pt", CHECKPOINT_KIND, payload)
 
     def _load_checkpoint(self, path: Path) -> None:
         payload = load_checkpoint(path)
@@ -497,16 +496,7 @@ def make_run_controller(run_dir: str | Path, config: TrainConfig) -> Controller:
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """A run checkpoint, loaded with ``weights_only=True``; clear errors for foreign files."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}")
-    try:
-        payload = torch.load(path, weights_only=True)
-    except Exception as e:
-        raise ValueError(f"{path}: not a readable checkpoint ({e})") from None
-    if not isinstance(payload, dict) or payload.get("kind") != CHECKPOINT_KIND:
-        raise ValueError(f"{path}: not a cac run checkpoint")
-    return payload
+    return load_payload(path, CHECKPOINT_KIND, "run")
 
 
 def load_run_config(run_dir: str | Path) -> TrainConfig:

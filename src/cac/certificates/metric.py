@@ -12,14 +12,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from cac.io import atomic_write
+from cac.checkpoints import load_network, save_network
 from cac.models.mlp import mlp
 from cac.systems.base import ControlAffineSystem
 
@@ -142,30 +142,9 @@ def save_metric(
     path: str | Path, cmg: MetricGenerator, extra: dict[str, Any] | None = None
 ) -> None:
     """Write the CMG's config and weights to ``path`` atomically (loadable with weights_only)."""
-    config = asdict(cmg.config)
-    config["hidden"] = list(config["hidden"])
-    payload = {"kind": "cac-metric", "config": config, "state_dict": cmg.state_dict()}
-    payload["extra"] = extra or {}
-    atomic_write(Path(path), lambda p: torch.save(payload, p))
+    save_network(path, "cac-metric", cmg.config, cmg, extra)
 
 
 def load_metric(path: str | Path) -> MetricGenerator:
     """The CMG saved by :func:`save_metric`, with clear errors for a missing or foreign file."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no metric checkpoint at {path}")
-    try:
-        payload = torch.load(path, weights_only=True)
-    except Exception as e:
-        raise ValueError(f"{path}: not a readable checkpoint ({e})") from None
-    if not isinstance(payload, dict) or payload.get("kind") != "cac-metric":
-        raise ValueError(f"{path}: not a cac metric checkpoint")
-    raw = dict(payload["config"])
-    raw["hidden"] = tuple(raw["hidden"])
-    cmg = MetricGenerator(MetricConfig(**raw))
-    try:
-        cmg.load_state_dict(payload["state_dict"])
-    except RuntimeError as e:
-        raise ValueError(f"{path}: weights do not match the saved config ({e})") from None
-    cmg.eval()
-    return cmg
+    return load_network(path, "cac-metric", "metric", lambda c: MetricGenerator(MetricConfig(**c)))

@@ -16,8 +16,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from cac.checkpoints import load_network, save_payload
 from cac.control.lqr import LQRConfig, LQRGains
-from cac.io import atomic_write
 from cac.models.mlp import mlp
 from cac.models.policy import ObservationEncoder
 from cac.sim.references import uniform
@@ -144,30 +144,15 @@ class SDLQRController:
 
 
 def save_sdc(path: str | Path, sdc: SDCFactorisation, metrics: dict[str, float]) -> None:
-    payload = {
-        "kind": "cac-sdc",
-        "system": sdc.system_name,
-        "hidden": list(sdc.hidden),
-        "state_dict": sdc.state_dict(),
-        "metrics": metrics,
-    }
-    atomic_write(Path(path), lambda p: torch.save(payload, p))
+    config = {"system": sdc.system_name, "hidden": list(sdc.hidden)}
+    save_payload(
+        path, "cac-sdc", {"config": config, "state_dict": sdc.state_dict(), "extra": metrics}
+    )
 
 
 def load_sdc(path: str | Path) -> SDCFactorisation:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no SD-LQR factorisation at {path}")
-    try:
-        payload = torch.load(path, weights_only=True)
-    except Exception as e:
-        raise ValueError(f"{path}: not a readable checkpoint ({e})") from None
-    if not isinstance(payload, dict) or payload.get("kind") != "cac-sdc":
-        raise ValueError(f"{path}: not a cac SD-LQR factorisation")
-    system = make_system(payload["system"])
-    sdc = SDCFactorisation(system, torch.ones(system.n), tuple(payload["hidden"]))
-    try:
-        sdc.load_state_dict(payload["state_dict"])
-    except RuntimeError as e:
-        raise ValueError(f"{path}: weights do not match ({e})") from None
-    return sdc.eval()
+    def build(config: dict[str, Any]) -> SDCFactorisation:
+        system = make_system(config["system"])
+        return SDCFactorisation(system, torch.ones(system.n), tuple(config["hidden"]))
+
+    return load_network(path, "cac-sdc", "SD-LQR factorisation", build)

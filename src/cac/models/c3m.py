@@ -8,14 +8,14 @@ the tracking error scaled by Xₑ (angles wrapped) and δu is scaled by U's half
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from cac.io import atomic_write
+from cac.checkpoints import load_network, save_network
 from cac.models.mlp import mlp
 from cac.models.policy import ObservationEncoder
 from cac.sim.tracking import Observation
@@ -74,28 +74,10 @@ class C3MController(nn.Module):
 def save_c3m(
     path: str | Path, controller: C3MController, extra: dict[str, Any] | None = None
 ) -> None:
-    config = asdict(controller.config)
-    config["hidden"] = list(config["hidden"])
-    payload = {"kind": "cac-c3m", "config": config, "state_dict": controller.state_dict()}
-    payload["extra"] = extra or {}
-    atomic_write(Path(path), lambda p: torch.save(payload, p))
+    save_network(path, "cac-c3m", controller.config, controller, extra)
 
 
 def load_c3m(path: str | Path) -> C3MController:
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no C3M controller checkpoint at {path}")
-    try:
-        payload = torch.load(path, weights_only=True)
-    except Exception as e:
-        raise ValueError(f"{path}: not a readable checkpoint ({e})") from None
-    if not isinstance(payload, dict) or payload.get("kind") != "cac-c3m":
-        raise ValueError(f"{path}: not a cac C3M controller checkpoint")
-    raw = dict(payload["config"])
-    raw["hidden"] = tuple(raw["hidden"])
-    try:
-        controller = C3MController(C3MNetConfig(**raw))
-        controller.load_state_dict(payload["state_dict"])
-    except (TypeError, ValueError, RuntimeError) as e:
-        raise ValueError(f"{path}: weights do not match the saved config ({e})") from None
-    return controller.eval()
+    return load_network(
+        path, "cac-c3m", "C3M controller", lambda c: C3MController(C3MNetConfig(**c))
+    )

@@ -10,14 +10,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from cac.io import atomic_write
+from cac.checkpoints import load_network, save_network
 from cac.models.mlp import mlp
 from cac.sim.tracking import Observation
 from cac.systems import make_system
@@ -136,29 +136,9 @@ def save_policy(
     path: str | Path, policy: GaussianPolicy, extra: dict[str, Any] | None = None
 ) -> None:
     """Write the actor's config and weights to ``path`` atomically (loadable with weights_only)."""
-    config = asdict(policy.config)
-    config["hidden"] = list(config["hidden"])
-    payload = {"kind": "cac-policy", "config": config, "state_dict": policy.state_dict()}
-    payload["extra"] = extra or {}
-    atomic_write(Path(path), lambda p: torch.save(payload, p))
+    save_network(path, "cac-policy", policy.config, policy, extra)
 
 
 def load_policy(path: str | Path) -> GaussianPolicy:
     """The actor saved by :func:`save_policy`, with clear errors for a missing or foreign file."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no policy checkpoint at {path}")
-    try:
-        payload = torch.load(path, weights_only=True)
-    except Exception as e:
-        raise ValueError(f"{path}: not a readable checkpoint ({e})") from None
-    if not isinstance(payload, dict) or payload.get("kind") != "cac-policy":
-        raise ValueError(f"{path}: not a cac policy checkpoint")
-    raw = dict(payload["config"])
-    raw["hidden"] = tuple(raw["hidden"])
-    try:
-        policy = GaussianPolicy(PolicyConfig(**raw))
-        policy.load_state_dict(payload["state_dict"])
-    except (TypeError, ValueError, RuntimeError) as e:
-        raise ValueError(f"{path}: weights do not match the saved config ({e})") from None
-    return policy.eval()
+    return load_network(path, "cac-policy", "policy", lambda c: GaussianPolicy(PolicyConfig(**c)))

@@ -270,17 +270,22 @@ def _names(text: str) -> list[str]:
     return names
 
 
-def cmd_robustness(args: argparse.Namespace) -> int:
-    from cac.eval.robustness import robustness_sweep
-
-    levels = [float(v) for v in _names(args.levels)]
-    result = robustness_sweep(args.runs, args.vary, levels, args.out, args.base or "")
-    if args.json:
+def _print_table_result(result: dict[str, object], as_json: bool) -> int:
+    """Print a result holding a Markdown ``table`` and the ``files`` written (or its JSON)."""
+    if as_json:
         _print_json(result)
     else:
         print(result["table"])
         print(f"wrote {', '.join(result['files'])}")
     return 0
+
+
+def cmd_robustness(args: argparse.Namespace) -> int:
+    from cac.eval.robustness import robustness_sweep
+
+    levels = [float(v) for v in _names(args.levels)]
+    result = robustness_sweep(args.runs, args.vary, levels, args.out, args.base or "")
+    return _print_table_result(result, args.json)
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -325,12 +330,7 @@ def cmd_sim2real(args: argparse.Namespace) -> int:
     from cac.eval.sim2real import sim_to_real
 
     result = sim_to_real(args.runs, args.out, args.draws, args.pattern, args.seed)
-    if args.json:
-        _print_json(result)
-    else:
-        print(result["table"])
-        print(f"wrote {', '.join(result['files'])}")
-    return 0
+    return _print_table_result(result, args.json)
 
 
 def cmd_report(args: argparse.Namespace) -> int:

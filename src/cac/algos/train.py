@@ -69,6 +69,18 @@ def _streams(seed: int) -> dict[str, int]:
     return {name: int(s) for name, s in zip(names, states, strict=True)}
 
 
+def prepare_run_dir(out: Path, config: TrainConfig, resume: bool) -> None:
+    """Create ``out`` and write its config; an existing run is resumed only with the same config."""
+    out.mkdir(parents=True, exist_ok=True)
+    saved = out / "config.json"
+    if saved.is_file():
+        if not resume:
+            raise ValueError(f"{out} already holds a run; pass --resume or use another --out")
+        if json.loads(saved.read_text()) != to_dict(config):
+            raise ValueError(f"{out} holds a run with a different config; cannot resume it")
+    write_json(saved, to_dict(config))
+
+
 @dataclass
 class RunState:
     """The mutable progress of a run, saved in every checkpoint."""
@@ -93,9 +105,7 @@ class Trainer:
         log: Callable[[str], None] = print,
     ) -> None:
         self.config, self.out, self.progress, self.log = config, Path(out), progress, log
-        self.out.mkdir(parents=True, exist_ok=True)
-        self._check_out_dir(resume)
-        write_json(self.out / "config.json", to_dict(config))
+        prepare_run_dir(self.out, config, resume)
         seeds = _streams(config.seed)
         self.system = make_system(config.system)
         self.state = RunState()
@@ -139,16 +149,6 @@ class Trainer:
                 self._pretrain_dynamics(seeds["dynamics"])
             self.env.reset(seeds["env"] % 2**32)
         self._tensorboard = self._open_tensorboard()
-
-    def _check_out_dir(self, resume: bool) -> None:
-        existing = self.out / "config.json"
-        if not existing.is_file():
-            return
-        if not resume:
-            raise ValueError(f"{self.out} already holds a run; pass --resume or use another --out")
-        saved = json.loads(existing.read_text())
-        if saved != to_dict(self.config):
-            raise ValueError(f"{self.out} holds a run with a different config; cannot resume it")
 
     def _pretrain_dynamics(self, seed: int) -> None:
         dyn = self.config.cac.dynamics
@@ -433,13 +433,7 @@ def fit_model_based(
     Resuming refits (the fit is deterministic and takes seconds to minutes).
     """
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    saved = out / "config.json"
-    if saved.is_file() and not resume:
-        raise ValueError(f"{out} already holds a run; pass --resume or use another --out")
-    if saved.is_file() and json.loads(saved.read_text()) != to_dict(config):
-        raise ValueError(f"{out} holds a run with a different config; cannot resume it")
-    write_json(saved, to_dict(config))
+    prepare_run_dir(out, config, resume)
     dyn = config.cac.dynamics
     start = time.perf_counter()
     system = make_system(config.system)

@@ -43,7 +43,7 @@ from cac.certificates.losses import ccm_loss
 from cac.certificates.metric import MetricGenerator, save_metric
 from cac.certificates.rewards import MetricReward, metric_reward_from, tracking_reward
 from cac.checkpoints import load_payload, save_payload
-from cac.control.lqr import LQRController
+from cac.control.lqr import LQRController, RiccatiController
 from cac.control.sdlqr import SDLQRController, fit_sdc, load_sdc, save_sdc
 from cac.eval.banks import make_bank
 from cac.eval.controllers import Controller
@@ -147,7 +147,7 @@ class Trainer:
         else:
             if config.algo in MODEL_BASED:
                 self._pretrain_dynamics(seeds["dynamics"])
-            self.env.reset(seeds["env"] % 2**32)
+            self.env.reset(seeds["env"])
         self._tensorboard = self._open_tensorboard()
 
     def _pretrain_dynamics(self, seed: int) -> None:
@@ -251,7 +251,6 @@ class Trainer:
         """Train to the budget (or ``max_updates`` more updates, to simulate an interruption)."""
         c, s = self.config, self.state
         per_update = c.steps_per_update
-        total_updates = s.iteration + max(0, (c.total_steps - s.env_steps) // per_update)
         bar = tqdm(
             total=c.total_steps,
             initial=s.env_steps,
@@ -296,7 +295,6 @@ class Trainer:
                 f"total_steps {c.total_steps} leaves no PPO update "
                 f"(one needs {per_update} steps after {s.env_steps} already spent)"
             )
-        del total_updates
         return self.finish()
 
     def _update(self) -> dict[str, float]:
@@ -537,7 +535,7 @@ def evaluate_run(
     }
     if not p.is_nominal:
         summary["perturbation"] = dataclasses.asdict(p)
-    if isinstance(controller, (LQRController, SDLQRController)):
+    if isinstance(controller, RiccatiController):
         # Riccati solves without a stabilising solution during the evaluation (kept visible).
         summary["riccati_fallbacks"] = controller.fallbacks
     if write:

@@ -75,8 +75,13 @@ class LQRGains:
         return torch.from_numpy(K), torch.from_numpy(failed)
 
 
-class LQRController:
-    """Online LQR: every step, linearise the model at each (x*ₖ, u*ₖ) and solve the CARE."""
+class RiccatiController:
+    """δu = −K e with K from a CARE solved every step; subclasses give the pair (A, B).
+
+    :meth:`linearisation` returns the pairs of P distinct points and ``which`` (N,) mapping each
+    environment to its point, so environments that share a point share its solve. A failed
+    solve keeps that environment's previous gain (zero before any) and is counted.
+    """
 
     def __init__(self, model: ControlAffineSystem, config: LQRConfig | None = None) -> None:
         self.model = model
@@ -87,13 +92,12 @@ class LQRController:
     def fallbacks(self) -> int:
         return self.gains.fallbacks
 
+    def linearisation(self, obs: Observation) -> tuple[Tensor, Tensor, Tensor]:
+        """A: (P, n, n), B: (P, n, m) and which: (N,) long."""
+        raise NotImplementedError
+
     def __call__(self, obs: Observation) -> Tensor:
-        # Environments that follow the same reference share (x*ₖ, u*ₖ): solve each point once.
-        points, which = torch.unique(
-            torch.cat((obs.x_ref, obs.u_ref), dim=-1), dim=0, return_inverse=True
-        )
-        n = self.model.n
-        A, B = linearise(self.model, points[:, :n].float(), points[:, n:].float())
+        A, B, which = self.linearisation(obs)
         K_points, failed = self.gains.solve(A, B)
         K = K_points[which]
         if self._last is not None and self._last.shape == K.shape:
@@ -101,6 +105,19 @@ class LQRController:
         self._last = K
         e = self.model.state_error(obs.x, obs.x_ref).double()
         return -torch.einsum("nij,nj->ni", K, e).to(obs.x.dtype)
+
+
+class LQRController(RiccatiController):
+    """Online LQR: every step, linearise the model at each (x*ₖ, u*ₖ) and solve the CARE."""
+
+    def linearisation(self, obs: Observation) -> tuple[Tensor, Tensor, Tensor]:
+        # Environments that follow the same reference share (x*ₖ, u*ₖ): solve each point once.
+        points, which = torch.unique(
+            torch.cat((obs.x_ref, obs.u_ref), dim=-1), dim=0, return_inverse=True
+        )
+        n = self.model.n
+        A, B = linearise(self.model, points[:, :n].float(), points[:, n:].float())
+        return A, B, which
 
 
 def gain_schedule(

@@ -17,7 +17,7 @@ import torch
 from torch import Tensor, nn
 
 from cac.checkpoints import load_network, save_payload
-from cac.control.lqr import LQRConfig, LQRGains
+from cac.control.lqr import LQRConfig, RiccatiController
 from cac.models.mlp import mlp
 from cac.models.policy import ObservationEncoder
 from cac.sim.references import uniform
@@ -113,34 +113,24 @@ def fit_sdc(
     return sdc.eval(), metrics
 
 
-class SDLQRController:
+class SDLQRController(RiccatiController):
     """δu = −R⁻¹B̂(x)ᵀP e with P from the CARE of (A_f + Σⱼ u*ⱼ B_fⱼ, B̂(x)) at every step."""
 
     def __init__(
         self, model: ControlAffineSystem, sdc: SDCFactorisation, config: Any | None = None
     ) -> None:
-        self.model, self.sdc = model, sdc
         q, r = (1.0, 1.0) if config is None else (config.q, config.r)
-        self.gains = LQRGains(LQRConfig(q, r), model.n, model.m)
-        self._last: Tensor | None = None
+        super().__init__(model, LQRConfig(q, r))
+        self.sdc = sdc
 
-    @property
-    def fallbacks(self) -> int:
-        return self.gains.fallbacks
-
-    def __call__(self, obs: Observation) -> Tensor:
+    def linearisation(self, obs: Observation) -> tuple[Tensor, Tensor, Tensor]:
+        # The pair depends on x itself, so every environment has its own point.
         x, x_ref, u_ref = (f.float() for f in obs[:3])
         with torch.no_grad():
             A_f, B_f = self.sdc(x, x_ref)
             A = A_f + torch.einsum("nj,njik->nik", u_ref, B_f)
             B = self.model.B(x)
-        previous = (
-            self._last if self._last is not None and self._last.shape[0] == x.shape[0] else None
-        )
-        K, _ = self.gains.solve(A, B, previous)
-        self._last = K
-        e = self.model.state_error(obs.x, obs.x_ref).double()
-        return -torch.einsum("nij,nj->ni", K, e).to(obs.x.dtype)
+        return A, B, torch.arange(x.shape[0])
 
 
 def save_sdc(path: str | Path, sdc: SDCFactorisation, metrics: dict[str, float]) -> None:

@@ -1,4 +1,4 @@
-"""Figures that read evaluation results: reference vs actual trajectories."""
+"""Figures that read evaluation results, and the one way every figure is saved."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
+from matplotlib.figure import Figure
 
 from cac.eval.harness import Evaluation
 from cac.io import atomic_write
@@ -48,10 +49,20 @@ def plot_tracking(
     fig.suptitle(title or spec.name)
     fig.tight_layout()
 
-    def save(tmp: Path) -> None:
-        fig.savefig(tmp, format="png", dpi=120)
+    return save_figure(fig, path, dpi=120)[0]
 
+
+def save_figure(
+    fig: Figure, path: str | os.PathLike[str], formats: tuple[str, ...] = ("png",), dpi: int = 150
+) -> list[Path]:
+    """Write ``fig`` atomically as ``path`` with each suffix in ``formats``, then close it."""
+    base = Path(path).with_suffix("")
     try:
-        return atomic_write(path, save)
+        return [
+            atomic_write(
+                base.with_suffix(f".{ext}"), lambda p, e=ext: fig.savefig(p, format=e, dpi=dpi)
+            )
+            for ext in formats
+        ]
     finally:
         plt.close(fig)

@@ -42,9 +42,7 @@ def robustness_sweep(
         method = method_of(to_dict(config))
         for level in levels:
             spec = _spec(vary, level, base)
-            nominal = vary.startswith("param:") and level == 1.0 and not base
-            perturbation = None if nominal else parse_perturbation(spec)
-            summary = evaluate_run(run, "test", perturbation=perturbation)
+            summary = evaluate_run(run, "test", perturbation=parse_perturbation(spec))
             rows.append(
                 {
                     "run": str(run),
@@ -79,10 +77,7 @@ def robustness_sweep(
 
 
 def _plot(frame: pd.DataFrame, vary: str, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from cac.eval.plots import plt, save_figure
 
     systems = list(dict.fromkeys(frame["system"]))
     fig, axes = plt.subplots(1, len(systems), figsize=(4.5 * len(systems), 3.5), squeeze=False)
@@ -97,5 +92,4 @@ def _plot(frame: pd.DataFrame, vary: str, path: Path) -> None:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    atomic_write(path, lambda p: fig.savefig(p, format="png", dpi=150))
-    plt.close(fig)
+    save_figure(fig, path)

@@ -115,10 +115,7 @@ def sim_to_real(
 
 
 def _plot(trajectories: dict[str, Any], bank: EvalBank, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from cac.eval.plots import plt, save_figure
 
     fig, axes = plt.subplots(1, max(len(trajectories), 1), figsize=(4.5 * len(trajectories), 4))
     axes = np.atleast_1d(axes)
@@ -134,5 +131,4 @@ def _plot(trajectories: dict[str, Any], bank: EvalBank, path: Path) -> None:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
-    atomic_write(path, lambda p: fig.savefig(p, format="png", dpi=150))
-    plt.close(fig)
+    save_figure(fig, path)

@@ -204,29 +204,10 @@ def error_curves(runs: list[RunRecord]) -> pd.DataFrame:
     return pd.concat(rows, ignore_index=True) if rows else pd.DataFrame()
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save_figure(fig, out: Path, stem: str) -> list[Path]:
-    plt = _pyplot()
-    paths = []
-    for ext in ("png", "pdf"):
-        path = out / f"{stem}.{ext}"
-        atomic_write(path, lambda p, ext=ext: fig.savefig(p, format=ext, dpi=150))
-        paths.append(path)
-    plt.close(fig)
-    return paths
-
-
 def figure2(curves: pd.DataFrame, out: Path) -> list[Path]:
     """Normalised tracking error over time: mean and 95% band over seeds, a panel per system."""
-    plt = _pyplot()
+    from cac.eval.plots import plt, save_figure
+
     systems = _ordered(curves["system"].unique(), SYSTEM_ORDER)
     fig, axes = plt.subplots(1, len(systems), figsize=(4 * len(systems), 3.2), squeeze=False)
     for ax, system in zip(axes[0], systems, strict=True):
@@ -247,14 +228,14 @@ def figure2(curves: pd.DataFrame, out: Path) -> list[Path]:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    return _save_figure(fig, out, "figure2_tracking_error")
+    return save_figure(fig, out / "figure2_tracking_error", ("png", "pdf"))
 
 
 def figure6(runs: list[RunRecord], out: Path) -> list[Path]:
     """Trajectories of every method on one shared test reference (reference 0, error 0)."""
+    from cac.eval.plots import plt, save_figure
     from cac.systems import make_system
 
-    plt = _pyplot()
     systems = _ordered({r.system for r in runs}, SYSTEM_ORDER)
     fig, axes = plt.subplots(1, len(systems), figsize=(4 * len(systems), 3.8), squeeze=False)
     for ax, system in zip(axes[0], systems, strict=True):
@@ -289,7 +270,7 @@ def figure6(runs: list[RunRecord], out: Path) -> list[Path]:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    return _save_figure(fig, out, "figure6_trajectories")
+    return save_figure(fig, out / "figure6_trajectories", ("png", "pdf"))
 
 
 def build_report(root: str | Path, out: str | Path) -> dict[str, Any]:

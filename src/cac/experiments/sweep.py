@@ -119,12 +119,20 @@ def run_job(job: Job) -> dict[str, Any]:
 
 def _local(jobs: list[Job], workers: int) -> Iterable[dict[str, Any]]:
     # spawn: a fresh interpreter per worker, so no torch thread pool is inherited by fork.
-    env = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    os.environ.update(env)
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(run_job, job) for job in jobs]
-        for future in as_completed(futures):
-            yield future.result()
+    # Workers read the thread variables at start-up; the caller's are restored afterwards.
+    saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    os.environ.update(dict.fromkeys(saved, "1"))
+    try:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+            futures = [pool.submit(run_job, job) for job in jobs]
+            for future in as_completed(futures):
+                yield future.result()
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 def _ray(jobs: list[Job], workers: int, address: str | None) -> Iterable[dict[str, Any]]:

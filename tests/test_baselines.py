@@ -2,8 +2,8 @@ import pandas as pd
 import pytest
 import torch
 
+from cac.algos.loop import Trainer
 from cac.algos.presets import preset_config
-from cac.algos.train import Trainer
 from cac.certificates.ccm import closed_loop, feedback_jacobian
 from cac.control.sdlqr import SDLQRController, fit_sdc, load_sdc, save_sdc
 from cac.models.c3m import C3MController, C3MNetConfig, load_c3m, save_c3m

@@ -113,7 +113,7 @@ def test_eval_perturb_and_robustness_commands(tmp_path, capsys):
 
 
 def test_real_robot_draws_follow_the_stated_distribution():
-    from cac.eval.sim2real import protocol_bank, real_robot
+    from cac.experiments.sim2real import protocol_bank, real_robot
 
     draws = [real_robot(i) for i in range(50)]
     factors = [f for d in draws for f in d.params.values()]

@@ -8,11 +8,11 @@ from cac.cli import main
 from cac.experiments.report import (
     bootstrap_ci,
     build_report,
-    find_runs,
     interquartile_mean,
     table1,
 )
 from cac.experiments.sweep import Job, plan, run_sweep
+from cac.runs import find_runs
 
 
 def _tiny(tmp_path):

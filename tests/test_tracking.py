@@ -3,8 +3,8 @@ import math
 import pytest
 import torch
 
-from cac.certificates.rewards import MetricReward, metric_reward_from, tracking_reward
 from cac.sim.references import sample_references
+from cac.sim.rewards import MetricReward, metric_reward_from, tracking_reward
 from cac.sim.tracking import MAX_SEED, TrackingEnv, check_seed
 from cac.systems import make_system
 

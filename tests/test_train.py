@@ -5,9 +5,10 @@ import pytest
 import torch
 
 from cac.algos.config import TrainConfig, from_dict, replace, to_dict
+from cac.algos.loop import Trainer, load_checkpoint
 from cac.algos.presets import preset_config
-from cac.algos.train import Trainer, evaluate_run, load_checkpoint
 from cac.cli import main
+from cac.runs import evaluate_run
 
 TIMING = ["wall_seconds"]
 

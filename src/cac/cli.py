@@ -53,28 +53,25 @@ def cmd_systems(args: argparse.Namespace) -> int:
 def cmd_simulate(args: argparse.Namespace) -> int:
     from cac.eval.banks import make_bank
     from cac.eval.controllers import make_controller
-    from cac.eval.harness import bank_env, evaluate, save_evaluation
-    from cac.eval.plots import plot_tracking
-    from cac.eval.timing import inference_time_ms
+    from cac.eval.scoring import score
     from cac.io import write_json
     from cac.systems import make_system
 
     system = make_system(args.system)
     controller = make_controller(args.controller, system)
     bank = make_bank(system, args.bank)
-    result = evaluate(system, controller, bank, progress=not args.json)
-    out = save_evaluation(args.out, result)
-    plot_tracking(system, result, out / "tracking.png", f"{system.name}: {args.controller}")
-    _, first_obs = bank_env(system, bank)
+    out = Path(args.out)
     summary = {
         "system": system.name,
         "controller": args.controller,
-        "bank": args.bank,
-        "episodes": bank.episodes,
-        "mauc_mean": result.mauc_mean,
-        "mauc_ci95": result.mauc_ci95,
-        "terminated_fraction": float(result.episodes["terminated"].mean()),
-        "inference_ms": inference_time_ms(controller, first_obs),
+        **score(
+            system,
+            controller,
+            bank,
+            out=out,
+            title=f"{system.name}: {args.controller}",
+            progress=not args.json,
+        ),
         "out": str(out),
     }
     write_json(out / "summary.json", summary)
@@ -142,7 +139,7 @@ def cmd_fit_dynamics(args: argparse.Namespace) -> int:
 def cmd_certify(args: argparse.Namespace) -> int:
     from cac.algos.fit_dynamics import load_dynamics
     from cac.certificates.metric import load_metric
-    from cac.certificates.report import certify, format_report
+    from cac.experiments.certify import certify, format_report
     from cac.io import write_json
     from cac.models.policy import load_policy
     from cac.systems import make_system
@@ -182,13 +179,13 @@ def _parse_overrides(pairs: Sequence[str]) -> dict[str, object]:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    from cac.algos.loop import train
     from cac.algos.presets import preset_config
-    from cac.algos.train import run_training
 
     config = preset_config(
         args.algo, args.system, args.preset, args.seed, **_parse_overrides(args.set)
     )
-    summary = run_training(
+    summary = train(
         config, args.out, resume=args.resume, progress=not args.json, log=_log(args.json)
     )
     summary["out"] = str(args.out)
@@ -222,8 +219,8 @@ def _summary_line(summary: dict[str, object]) -> str:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from cac.algos.train import evaluate_run
     from cac.eval.perturb import parse_perturbation
+    from cac.runs import evaluate_run
 
     perturbation = parse_perturbation(args.perturb) if args.perturb else None
     summary = evaluate_run(args.run, args.bank, perturbation=perturbation)
@@ -281,7 +278,7 @@ def _print_table_result(result: dict[str, object], as_json: bool) -> int:
 
 
 def cmd_robustness(args: argparse.Namespace) -> int:
-    from cac.eval.robustness import robustness_sweep
+    from cac.experiments.robustness import robustness_sweep
 
     levels = [float(v) for v in _names(args.levels)]
     result = robustness_sweep(args.runs, args.vary, levels, args.out, args.base or "")
@@ -327,7 +324,7 @@ def cmd_reference(args: argparse.Namespace) -> int:
 
 
 def cmd_sim2real(args: argparse.Namespace) -> int:
-    from cac.eval.sim2real import sim_to_real
+    from cac.experiments.sim2real import sim_to_real
 
     result = sim_to_real(args.runs, args.out, args.draws, args.pattern, args.seed)
     return _print_table_result(result, args.json)
@@ -410,12 +407,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_certify)
 
-    from cac.algos.config import ALGOS
     from cac.algos.presets import PRESETS
+    from cac.algos.registry import algorithm_names
 
     p = sub.add_parser("train", help="train PPO or CAC; resumable run directory")
     p.add_argument("--system", required=True)
-    p.add_argument("--algo", choices=ALGOS, default="cac")
+    p.add_argument("--algo", choices=algorithm_names(), default="cac")
     p.add_argument("--preset", choices=PRESETS, default="quick")
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--out", required=True, help="run directory")

@@ -15,12 +15,6 @@ from cac.rl.ppo import PPOConfig
 from cac.sim.tracking import check_seed
 from cac.systems import available_systems
 
-ALGOS = ("cac", "ppo", "c3m", "lqr", "sd-lqr")
-LEARNED = ("cac", "ppo", "c3m")
-"""Algorithms trained on rollouts of their own controller (the others only fit models)."""
-MODEL_BASED = ("cac", "c3m", "lqr", "sd-lqr")
-"""Algorithms that fit the dynamics model first (its data counted in the budget)."""
-
 
 @dataclass(frozen=True)
 class CACConfig:
@@ -104,6 +98,7 @@ class TrainConfig:
 
     system: str = "car"
     algo: str = "cac"
+    """A registered algorithm (:mod:`cac.algos.registry`)."""
     preset: str = "custom"
     seed: int = 0
     total_steps: int = 2_000_000
@@ -129,8 +124,10 @@ class TrainConfig:
             raise ValueError(
                 f"unknown system {self.system!r}; choose one of: {', '.join(available_systems())}"
             )
-        if self.algo not in ALGOS:
-            raise ValueError(f"unknown algo {self.algo!r}; choose one of: {', '.join(ALGOS)}")
+        # Imported here: the registry imports the algorithms, which import this module.
+        from cac.algos.registry import algorithm_class
+
+        algorithm_class(self.algo)
         check_seed(self.seed, "seed")
         for name in ("total_steps", "eval_every", "checkpoint_every", "threads"):
             if getattr(self, name) < 1:
@@ -142,6 +139,10 @@ class TrainConfig:
     @property
     def steps_per_update(self) -> int:
         return self.ppo.num_envs * self.ppo.rollout_steps
+
+    def identity(self) -> dict[str, Any]:
+        """The fields that name a run in every summary."""
+        return {"system": self.system, "algo": self.algo, "seed": self.seed, "preset": self.preset}
 
 
 def to_dict(config: Any) -> dict[str, Any]:

@@ -15,7 +15,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from cac.algos.config import ALGOS, TrainConfig, replace
+from cac.algos.config import TrainConfig, replace
+from cac.algos.registry import algorithm_class
 from cac.systems import available_systems
 
 PRESETS = ("smoke", "quick", "paper")
@@ -78,8 +79,7 @@ def preset_config(
     """The ``name`` preset of ``algo`` on ``system`` with ``seed``, plus dotted ``overrides``."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of: {', '.join(PRESETS)}")
-    if algo not in ALGOS:
-        raise ValueError(f"unknown algo {algo!r}; choose one of: {', '.join(ALGOS)}")
+    algorithm_class(algo)
     if system not in available_systems():
         raise ValueError(
             f"unknown system {system!r}; choose one of: {', '.join(available_systems())}"

@@ -10,7 +10,7 @@ from torch import Tensor
 
 from cac.certificates.ccm import ClosedLoop, Residuals, ccm_residuals
 from cac.certificates.metric import MetricFn
-from cac.certificates.rewards import metric_reward_from
+from cac.sim.rewards import metric_reward_from
 
 PDForm = Literal["random", "eigen"]
 

@@ -92,6 +92,10 @@ class RiccatiController:
     def fallbacks(self) -> int:
         return self.gains.fallbacks
 
+    def diagnostics(self) -> dict[str, int]:
+        """Riccati solves without a stabilising solution so far (kept visible in summaries)."""
+        return {"riccati_fallbacks": self.fallbacks}
+
     def linearisation(self, obs: Observation) -> tuple[Tensor, Tensor, Tensor]:
         """A: (P, n, n), B: (P, n, m) and which: (N,) long."""
         raise NotImplementedError

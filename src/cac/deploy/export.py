@@ -42,25 +42,22 @@ def metadata_path(model_path: str | Path) -> Path:
 def export_run(run_dir: str | Path, out: str | Path, fmt: str = "onnx") -> dict[str, Any]:
     """Write ``out`` (the ONNX graph) and ``out.json`` (metadata) for the run's policy."""
     import cac
-    from cac.algos.config import LEARNED
-    from cac.algos.train import load_run_config
-    from cac.models.c3m import load_c3m
-    from cac.models.policy import load_policy
+    from cac.runs import load_policy_network, load_run_config
     from cac.systems import make_system
 
     if fmt != "onnx":
         raise ValueError(f"unknown export format {fmt!r}; the only one is onnx")
     run_dir, out = Path(run_dir), Path(out)
     config = load_run_config(run_dir)
-    if config.algo not in LEARNED:
+    try:
+        policy = load_policy_network(run_dir, config)
+    except FileNotFoundError as e:
+        raise ValueError(f"{run_dir} has no policy to export ({e})") from None
+    if policy is None:
         raise ValueError(
             f"{run_dir} is a {config.algo} run: it has no policy network to export "
             "(its controller solves a Riccati equation every step)"
         )
-    policy_path = run_dir / "policy.pt"
-    if not policy_path.is_file():
-        raise ValueError(f"{run_dir} has no policy to export (policy.pt missing)")
-    policy = load_c3m(policy_path) if config.algo == "c3m" else load_policy(policy_path)
     system = make_system(config.system)
     model = AppliedControl(policy, system.u_min, system.u_max).eval()
     n, m = system.n, system.m

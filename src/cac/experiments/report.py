@@ -6,9 +6,7 @@ can be rebuilt at any time and from runs made on other machines.
 
 from __future__ import annotations
 
-import json
 import platform
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -17,56 +15,12 @@ import pandas as pd
 
 from cac.eval.metrics import mean_ci95
 from cac.io import atomic_write, write_text
+from cac.runs import RunRecord, find_runs
 
 METHOD_ORDER = ("cac", "cac-no-entropy", "c3m", "ppo", "sd-lqr", "lqr")
 SYSTEM_ORDER = ("car", "pvtol", "neurallander", "quadrotor", "turtlebot")
 COLOURS = dict(zip(METHOD_ORDER, ("C0", "C0", "C2", "C3", "C4", "C5"), strict=True))
 """One colour per method in every panel (the ablation shares CAC's, dashed)."""
-
-
-@dataclass(frozen=True)
-class RunRecord:
-    path: Path
-    system: str
-    method: str
-    seed: int
-    preset: str
-    total_steps: int
-    summary: dict[str, Any]
-
-
-def method_of(config: dict[str, Any]) -> str:
-    """The sweep method a run config belongs to (CAC without CMG entropy is its own method)."""
-    if config["algo"] == "cac" and not config["cac"]["cmg_entropy"]:
-        return "cac-no-entropy"
-    return config["algo"]
-
-
-def find_runs(root: str | Path) -> tuple[list[RunRecord], list[Path]]:
-    """Finished runs under ``root`` and the run directories that have not finished."""
-    runs, unfinished = [], []
-    for config_path in sorted(Path(root).rglob("config.json")):
-        run = config_path.parent
-        if run.name == "dynamics":
-            continue
-        summary_path = run / "summary.json"
-        if not summary_path.is_file():
-            unfinished.append(run)
-            continue
-        config = json.loads(config_path.read_text())
-        summary = json.loads(summary_path.read_text())
-        runs.append(
-            RunRecord(
-                run,
-                config["system"],
-                method_of(config),
-                int(config["seed"]),
-                config["preset"],
-                int(config["total_steps"]),
-                summary,
-            )
-        )
-    return runs, unfinished
 
 
 def interquartile_mean(values: np.ndarray) -> float:
@@ -195,7 +149,9 @@ def error_curves(runs: list[RunRecord]) -> pd.DataFrame:
     """Mean normalised error over the episodes alive at each time, per run: tidy table."""
     rows = []
     for r in runs:
-        steps = pd.read_csv(r.path / "test" / "steps.csv", usecols=["step", "time", "norm_error"])
+        steps = pd.read_csv(
+            r.paths.evaluation("test") / "steps.csv", usecols=["step", "time", "norm_error"]
+        )
         curve = steps.groupby("step", as_index=False).agg(
             time=("time", "first"), norm_error=("norm_error", "mean")
         )
@@ -247,10 +203,10 @@ def figure6(runs: list[RunRecord], out: Path) -> list[Path]:
             chosen.setdefault(r.method, r)
         for method in _ordered(chosen, METHOD_ORDER):
             r = chosen[method]
-            episodes = pd.read_csv(r.path / "test" / "episodes.csv")
+            episodes = pd.read_csv(r.paths.evaluation("test") / "episodes.csv")
             pick = episodes[(episodes["reference"] == 0) & (episodes["initial_error"] == 0)]
             episode = int(pick["episode"].iloc[0])
-            steps = pd.read_csv(r.path / "test" / "steps.csv")
+            steps = pd.read_csv(r.paths.evaluation("test") / "steps.csv")
             steps = steps[steps["episode"] == episode]
             if not drawn_reference:
                 ax.plot(steps[f"xref_{a}"], steps[f"xref_{b}"], "k--", lw=2, label="reference")

@@ -20,17 +20,8 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
+from cac.algos.methods import METHODS
 from cac.io import write_json
-
-METHODS: dict[str, tuple[str, dict[str, Any]]] = {
-    "cac": ("cac", {}),
-    "cac-no-entropy": ("cac", {"cac.cmg_entropy": False}),
-    "ppo": ("ppo", {}),
-    "c3m": ("c3m", {}),
-    "lqr": ("lqr", {}),
-    "sd-lqr": ("sd-lqr", {}),
-}
-"""Sweep method → (algorithm, config overrides). ``cac-no-entropy`` is the paper's ablation."""
 
 BACKENDS = ("local", "ray")
 
@@ -97,15 +88,15 @@ def run_job(job: Job) -> dict[str, Any]:
         return {**record, "status": "skipped", "summary": json.loads(summary_path.read_text())}
     start = time.perf_counter()
     try:
+        from cac.algos.loop import train
         from cac.algos.presets import preset_config
-        from cac.algos.train import run_training
 
         algo, method_overrides = METHODS[job.method]
         config = preset_config(
             algo, job.system, job.preset, job.seed, **{**method_overrides, **job.overrides}
         )
         resume = (out / "config.json").is_file()
-        summary = run_training(config, out, resume=resume, progress=False, log=lambda m: None)
+        summary = train(config, out, resume=resume, progress=False, log=lambda m: None)
         record.update(status="resumed" if resume else "done", summary=summary)
     except Exception as e:  # a failing job is reported, the others go on
         record.update(

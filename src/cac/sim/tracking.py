@@ -13,8 +13,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from cac.certificates.rewards import RewardFn, tracking_reward
 from cac.sim.references import ReferenceBank, sample_references, uniform
+from cac.sim.rewards import RewardFn, tracking_reward
 from cac.sim.step_rule import clip_control, euler_step
 from cac.systems.base import ControlAffineSystem
 

@@ -17,11 +17,13 @@ import numpy as np
 import pandas as pd
 import torch
 
+from cac.algos.methods import method_of
 from cac.eval.banks import EvalBank
 from cac.eval.harness import evaluate
 from cac.eval.metrics import mean_ci95
 from cac.eval.perturb import Perturbation, perturb
 from cac.io import atomic_write, write_text
+from cac.runs import load_controller, load_run_config
 from cac.sim.references import pattern_references
 from cac.systems import make_system
 
@@ -63,10 +65,6 @@ def sim_to_real(
     runs: list[str], out: str | Path, draws: int = 10, pattern: str = "sine", seed: int = 0
 ) -> dict[str, Any]:
     """MAUC of every run on ``draws`` real-robot draws; writes sim2real.{csv,md,png}."""
-    from cac.algos.config import to_dict
-    from cac.algos.train import load_run_config, make_run_controller
-    from cac.experiments.report import method_of
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     system = make_system("turtlebot")
@@ -76,10 +74,10 @@ def sim_to_real(
         config = load_run_config(run)
         if config.system != "turtlebot":
             raise ValueError(f"{run} is a {config.system} run; the protocol is for the turtlebot")
-        method = method_of(to_dict(config))
+        method = method_of(config)
         for draw in [-1, *range(draws)]:
             perturbation = Perturbation() if draw < 0 else real_robot(draw, seed)
-            plant, controller = perturb(system, make_run_controller(run, config), perturbation)
+            plant, controller = perturb(system, load_controller(run, config), perturbation)
             result = evaluate(plant, controller, bank)
             rows.append(
                 {

@@ -1,4 +1,4 @@
-"""How well a metric certifies contraction: the CCM conditions checked on held-out states.
+"""The certificate report of ``cac certify``: the CCM conditions on two sets of states.
 
 States come from two sets: uniform over X (with a reference point x* = x − e, e ~ U(Xₑ), and
 u* ~ U(0.75·U)), and the states visited by the controller on the test bank. On each, the
@@ -10,29 +10,15 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-from torch import Tensor
 
-from cac.certificates.ccm import FeedbackFn, ccm_residuals, closed_loop
 from cac.certificates.metric import MetricGenerator
+from cac.certificates.statistics import condition_stats, uniform_states
 from cac.eval.banks import make_bank
 from cac.eval.controllers import OpenLoop
 from cac.eval.harness import rollout
 from cac.models.policy import GaussianPolicy, PolicyController
-from cac.sim.references import uniform
 from cac.sim.tracking import Observation
 from cac.systems.base import ControlAffineSystem
-
-
-def uniform_states(system: ControlAffineSystem, count: int, seed: int) -> Observation:
-    """x ~ U(X); x* = clip_X(x − e), e ~ U(Xₑ); u* ~ U(0.75·U); t ~ U(0, 1)."""
-    generator = torch.Generator().manual_seed(seed)
-    x = uniform(system.x_min, system.x_max, count, generator)
-    e = uniform(system.xe_min, system.xe_max, count, generator)
-    x_ref = torch.clamp(x - e, system.x_min, system.x_max)
-    clip = system.spec.ref_clip
-    u_ref = uniform(clip * system.u_min, clip * system.u_max, count, generator)
-    t = torch.rand(count, 1, generator=generator)
-    return Observation(x, x_ref, u_ref, t)
 
 
 def trajectory_states(
@@ -51,39 +37,6 @@ def trajectory_states(
     x_ref, u_ref = bank.references.at(bank.ref_index[episode], step)
     t = (step.float() / bank.references.max_steps)[:, None]
     return Observation(r.x[episode, step], x_ref, u_ref, t)
-
-
-def _quantiles(values: Tensor) -> dict[str, float]:
-    q = torch.quantile(values.double(), torch.tensor([0.5, 0.95], dtype=torch.float64))
-    return {"median": float(q[0]), "p95": float(q[1])}
-
-
-def condition_stats(
-    model: ControlAffineSystem,
-    cmg: MetricGenerator,
-    states: Observation,
-    policy: FeedbackFn | None,
-    lam: float,
-) -> dict[str, Any]:
-    """Fractions of states where C_M ≺ 0 and C_W1 ≺ 0 hold, their largest eigenvalues and ‖C_W2‖."""
-    x, x_ref, u_ref, t = (field.float() for field in states)
-    loop = closed_loop(model, x, x_ref, u_ref, policy, t).detached()
-    with torch.no_grad():
-        res = ccm_residuals(cmg.W, loop, x, lam)
-
-    def largest(C: Tensor) -> Tensor:
-        return torch.linalg.eigvalsh(0.5 * (C + C.transpose(-1, -2)))[..., -1]
-
-    top_M, top_W1 = largest(res.C_M), largest(res.C_W1)
-    w2 = torch.linalg.matrix_norm(res.C_W2).sum(-1)
-    return {
-        "states": int(x.shape[0]),
-        "C_M_negative_fraction": float((top_M < 0).float().mean()),
-        "C_W1_negative_fraction": float((top_W1 < 0).float().mean()),
-        "C_M_max_eig": _quantiles(top_M),
-        "C_W1_max_eig": _quantiles(top_W1),
-        "C_W2_fro": _quantiles(w2),
-    }
 
 
 def certify(

@@ -7,9 +7,11 @@ from typing import Any
 
 import pandas as pd
 
+from cac.algos.methods import method_of
 from cac.eval.metrics import mean_ci95
 from cac.eval.perturb import parse_perturbation
 from cac.io import atomic_write, write_text
+from cac.runs import evaluate_run, load_run_config
 
 
 def _spec(vary: str, level: float, base: str) -> str:
@@ -30,16 +32,12 @@ def robustness_sweep(
     runs: list[str], vary: str, levels: list[float], out: str | Path, base: str = ""
 ) -> dict[str, Any]:
     """Evaluate every run at every level; write robustness.{csv,md,png} to ``out``."""
-    from cac.algos.config import to_dict
-    from cac.algos.train import evaluate_run, load_run_config
-    from cac.experiments.report import method_of
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for run in runs:
         config = load_run_config(run)
-        method = method_of(to_dict(config))
+        method = method_of(config)
         for level in levels:
             spec = _spec(vary, level, base)
             summary = evaluate_run(run, "test", perturbation=parse_perturbation(spec))

@@ -1,0 +1,124 @@
+"""What an algorithm says to the shared training loop (:mod:`cac.algos.loop`).
+
+Two kinds exist:
+
+- :class:`RolloutAlgorithm` (PPO, CAC, C3M): trained on rollouts of its own policy. The loop
+  collects, validates, checkpoints and resumes; the algorithm says what it adds to a rollout
+  (:meth:`~RolloutAlgorithm.reward` and :meth:`~RolloutAlgorithm.prepare`), what it updates
+  (:meth:`~RolloutAlgorithm.update`), what it checkpoints (:meth:`~RolloutAlgorithm.state_dict`,
+  :meth:`~RolloutAlgorithm.save_best`) and what controller it yields
+  (:meth:`~Algorithm.load_controller`).
+- :class:`FittedAlgorithm` (LQR, SD-LQR): nothing trained on rollouts; models are fitted once.
+
+Both see the learned dynamics model when ``fits_dynamics`` is set; its simulated data is part
+of the run's budget.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from typing import Any, ClassVar, Protocol
+
+import torch
+from torch import Tensor
+
+from cac.algos.config import TrainConfig
+from cac.algos.fit_dynamics import FitResult
+from cac.eval.controllers import Controller
+from cac.models.dynamics import LearnedSystem
+from cac.rl.storage import Rollout
+from cac.rundir import RunPaths
+from cac.sim.rewards import RewardFn, tracking_reward
+from cac.systems.base import ControlAffineSystem
+
+Generators = dict[str, torch.Generator]
+"""The run's saved random streams by name: ``actions`` (collection), ``ppo``, ``cmg``."""
+
+
+class FeedbackPolicy(Protocol):
+    """A stochastic feedback law δu ~ N(mean(x, x*, u*, t), std²) as the collector samples it."""
+
+    def mean(self, x: Tensor, x_ref: Tensor, u_ref: Tensor, t: Tensor) -> Tensor: ...
+
+    def std(self) -> Tensor: ...
+
+    def train(self, mode: bool = True) -> Any: ...
+
+    def eval(self) -> Any: ...
+
+
+class Algorithm(ABC):
+    """A training method; one instance per run, built by the loop with the run's system."""
+
+    fits_dynamics: ClassVar[bool] = False
+    """Fit the learned model f̂, B̂ first (its simulated steps count toward the budget)."""
+
+    def __init__(
+        self, config: TrainConfig, system: ControlAffineSystem, generators: Generators
+    ) -> None:
+        self.config, self.system, self.generators = config, system, generators
+        self.learned: LearnedSystem | None = None
+
+    def attach_model(self, learned: LearnedSystem) -> None:
+        """Receive the frozen learned model (after the fit, or on resume from ``dynamics/``)."""
+        for p in learned.model.parameters():
+            p.requires_grad_(False)
+        self.learned = learned
+
+    def model(self) -> LearnedSystem:
+        """The learned model; an error for an algorithm that never fitted one."""
+        if self.learned is None:
+            raise RuntimeError(f"{type(self).__name__} has no learned model attached")
+        return self.learned
+
+    @classmethod
+    @abstractmethod
+    def load_controller(cls, run: RunPaths, config: TrainConfig) -> Controller:
+        """The controller a finished run directory holds (what ``cac eval`` scores)."""
+
+    @classmethod
+    def load_policy(cls, run: RunPaths, config: TrainConfig) -> FeedbackPolicy | None:
+        """The policy network of a finished run, for export; None for a controller without one
+        (the Riccati controllers solve an equation every step)."""
+        return None
+
+
+class RolloutAlgorithm(Algorithm):
+    """An algorithm trained on rollouts of :attr:`policy` (PPO, CAC, C3M)."""
+
+    policy: FeedbackPolicy
+    """The feedback law the collector samples and the validation bank scores (its mean)."""
+
+    def reward(self) -> RewardFn:
+        """The reward the simulator computes while collecting (PPO's by default)."""
+        return tracking_reward
+
+    def prepare(self, rollout: Rollout, iteration: int) -> tuple[Rollout, dict[str, float]]:
+        """Work on a fresh rollout before the update (CAC: the CMG phase and its relabelling)."""
+        return rollout, {}
+
+    @abstractmethod
+    def update(self, rollout: Rollout) -> dict[str, float]:
+        """One update on ``rollout``; returns the figures logged in ``metrics.csv``."""
+
+    @abstractmethod
+    def state_dict(self) -> dict[str, Any]:
+        """Everything to resume exactly: networks and optimisers, under top-level keys of the
+        run checkpoint (``config``, ``run``, ``env``, ``generators`` are the loop's)."""
+
+    @abstractmethod
+    def load_state_dict(self, payload: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` from a checkpoint payload (KeyError if a part is missing)."""
+
+    @abstractmethod
+    def save_best(self, run: RunPaths, extra: dict[str, Any]) -> None:
+        """Write the networks of the best validation checkpoint (``policy.pt``, …)."""
+
+
+class FittedAlgorithm(Algorithm):
+    """A controller with nothing trained on rollouts, only models fitted to data."""
+
+    @abstractmethod
+    def fit(self, run: RunPaths, fit: FitResult | None, log: Callable[[str], None]) -> None:
+        """Fit what the controller needs into ``run`` (``fit``: the dynamics fit, if any)."""

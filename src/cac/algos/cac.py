@@ -1,0 +1,105 @@
+"""CAC (Algorithm 1): PPO + the metric reward of Eq. (10) + a CMG phase (freeze-and-learn).
+
+Every ``cac.ppo_updates_per_cmg`` updates, the CMG takes gradient steps on Eq. (9) over states
+of the latest rollout with the policy frozen; then the rollout is relabelled with the updated,
+now frozen, metric and PPO updates the policy with the CMG frozen.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from cac.algos.base import Generators
+from cac.algos.config import TrainConfig
+from cac.algos.ppo import PPOAlgorithm
+from cac.certificates.ccm import closed_loop
+from cac.certificates.losses import ccm_loss
+from cac.certificates.metric import MetricGenerator, save_metric
+from cac.rl.ppo import flatten
+from cac.rl.storage import Rollout
+from cac.rundir import RunPaths
+from cac.sim.rewards import MetricReward, RewardFn, metric_reward_from
+from cac.systems.base import ControlAffineSystem
+
+
+class CACAlgorithm(PPOAlgorithm):
+    """PPO whose reward is shaped by a contraction metric that is learned alongside."""
+
+    fits_dynamics = True
+
+    def __init__(
+        self, config: TrainConfig, system: ControlAffineSystem, generators: Generators
+    ) -> None:
+        super().__init__(config, system, generators)
+        self.cmg = MetricGenerator.for_system(system)
+        self.cmg_optimiser = torch.optim.Adam(self.cmg.parameters(), lr=config.cac.cmg_lr)
+
+    def reward(self) -> RewardFn:
+        return MetricReward(self.cmg.M)
+
+    def prepare(self, rollout: Rollout, iteration: int) -> tuple[Rollout, dict[str, float]]:
+        c = self.config.cac
+        if iteration % c.ppo_updates_per_cmg != 0:
+            return rollout, {}
+        steps = c.cmg_steps + (c.cmg_warmup_steps if iteration == 0 else 0)
+        parts = self._cmg_phase(rollout, steps)
+        return self._relabel(rollout), parts
+
+    def _cmg_phase(self, rollout: Rollout, steps: int) -> dict[str, float]:
+        """``steps`` CMG gradient steps on states of ``rollout`` under the frozen policy."""
+        c, generator, learned = self.config.cac, self.generators["cmg"], self.model()
+        obs = flatten(rollout.obs)
+        parts: dict[str, float] = {}
+        for _ in range(steps):
+            size = obs.x.shape[0]
+            idx = torch.randint(size, (min(c.cmg_batch, size),), generator=generator)
+            x, x_ref, u_ref, t = (f[idx] for f in obs)
+            loop = closed_loop(learned, x, x_ref, u_ref, self.policy.mean, t).detached()
+            error = self.system.state_error(x, x_ref)
+            with torch.no_grad():
+                M_reward = self.cmg.M(x)
+            loss = ccm_loss(
+                self.cmg.sampler(x, generator),
+                loop,
+                x,
+                error,
+                c.ccm,
+                entropy=self.cmg.entropy(x) if c.cmg_entropy else None,
+                M_reward=M_reward,
+                generator=generator,
+            )
+            if not torch.isfinite(loss.total):
+                raise RuntimeError("the CMG loss became non-finite; lower cac.cmg_lr")
+            self.cmg_optimiser.zero_grad(set_to_none=True)
+            loss.total.backward()
+            torch.nn.utils.clip_grad_norm_(self.cmg.parameters(), 10.0)
+            self.cmg_optimiser.step()
+            parts = {f"cmg_{k}": float(v.detach()) for k, v in loss.parts.items()}
+            parts["cmg_loss"] = float(loss.total.detach())
+        return parts
+
+    def _relabel(self, rollout: Rollout) -> Rollout:
+        """Rewards of ``rollout`` under the current (just updated, now frozen) metric."""
+        final = flatten(rollout.final_obs)
+        error = self.system.state_error(final.x, final.x_ref)
+        with torch.no_grad():
+            rewards = metric_reward_from(error, self.cmg.M(final.x))
+        return rollout._replace(rewards=rewards.reshape(rollout.rewards.shape))
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            **super().state_dict(),
+            "cmg": self.cmg.state_dict(),
+            "cmg_optimiser": self.cmg_optimiser.state_dict(),
+        }
+
+    def load_state_dict(self, payload: dict[str, Any]) -> None:
+        super().load_state_dict(payload)
+        self.cmg.load_state_dict(payload["cmg"])
+        self.cmg_optimiser.load_state_dict(payload["cmg_optimiser"])
+
+    def save_best(self, run: RunPaths, extra: dict[str, Any]) -> None:
+        super().save_best(run, extra)
+        save_metric(run.metric, self.cmg, extra)

@@ -1,0 +1,372 @@
+"""The training loop every algorithm shares: budget, rollouts, validation, checkpoints, resume.
+
+:func:`train` runs any registered algorithm into a run directory (:mod:`cac.rundir`). A
+:class:`~cac.algos.base.RolloutAlgorithm` is driven by :class:`Trainer`; a
+:class:`~cac.algos.base.FittedAlgorithm` by :func:`fit_run`. Every file is written atomically;
+a killed run continues with ``resume=True`` from its last checkpoint and, because every random
+draw comes from a saved generator, reaches the same result.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+from tqdm.auto import tqdm
+
+from cac.algos.base import Algorithm, FittedAlgorithm, RolloutAlgorithm
+from cac.algos.config import TrainConfig, to_dict
+from cac.algos.fit_dynamics import (
+    FitResult,
+    StepOnlySimulator,
+    fit_dynamics,
+    load_dynamics,
+    save_dynamics,
+)
+from cac.algos.registry import algorithm_class
+from cac.checkpoints import load_payload, save_payload
+from cac.eval.banks import make_bank
+from cac.eval.harness import evaluate
+from cac.eval.scoring import score
+from cac.io import atomic_write, write_json
+from cac.models.dynamics import LearnedSystem
+from cac.models.policy import PolicyController
+from cac.rl.ppo import collect
+from cac.rl.storage import RolloutBuffer
+from cac.rundir import RunPaths
+from cac.runtime import num_threads
+from cac.sim.tracking import TrackingEnv
+from cac.systems import make_system
+
+CHECKPOINT_KIND = "cac-run-checkpoint"
+LOOP_KEYS = ("config", "run", "env", "generators")
+"""Top-level keys of a run checkpoint that belong to the loop, not to the algorithm."""
+
+Log = Callable[[str], None]
+
+
+def streams(seed: int) -> dict[str, int]:
+    """Independent seeds for every random consumer of a run."""
+    names = ("env", "actions", "ppo", "cmg", "networks", "dynamics")
+    states = np.random.SeedSequence(seed).generate_state(len(names))
+    return {name: int(s) for name, s in zip(names, states, strict=True)}
+
+
+def prepare_run_dir(run: RunPaths, config: TrainConfig, resume: bool) -> None:
+    """Create the run directory and write its config; an existing run is resumed only with the
+    same config."""
+    run.root.mkdir(parents=True, exist_ok=True)
+    if run.config.is_file():
+        if not resume:
+            raise ValueError(f"{run.root} already holds a run; pass --resume or use another --out")
+        if json.loads(run.config.read_text()) != to_dict(config):
+            raise ValueError(f"{run.root} holds a run with a different config; cannot resume it")
+    write_json(run.config, to_dict(config))
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """A run checkpoint, loaded with ``weights_only=True``; clear errors for foreign files."""
+    return load_payload(path, CHECKPOINT_KIND, "run")
+
+
+def final_evaluation(run: RunPaths, config: TrainConfig, algorithm: type[Algorithm]):
+    """Score the run's controller on the test bank and write ``test/`` (tables and plot)."""
+    system = make_system(config.system)
+    controller = algorithm.load_controller(run, config)
+    return {
+        **config.identity(),
+        **score(
+            system,
+            controller,
+            make_bank(system, "test"),
+            out=run.evaluation("test"),
+            title=f"{config.system}: {config.algo}, seed {config.seed}",
+        ),
+    }
+
+
+def fit_model(config: TrainConfig, progress: bool) -> tuple[FitResult, LearnedSystem, int, float]:
+    """Fit the learned model from simulator data: (fit, model, simulated steps, seconds)."""
+    dyn = config.cac.dynamics
+    system = make_system(config.system)
+    sim = StepOnlySimulator(system, dyn.num_envs)
+    start = time.perf_counter()
+    with num_threads(config.threads):
+        result = fit_dynamics(dyn, sim, progress=progress)
+    learned = LearnedSystem(system.spec, result.model.eval())
+    return result, learned, sim.steps_taken, time.perf_counter() - start
+
+
+@dataclass
+class RunState:
+    """The mutable progress of a run, saved in every checkpoint."""
+
+    iteration: int = 0
+    env_steps: int = 0
+    wall_seconds: float = 0.0
+    best_mauc: float = float("inf")
+    best_iteration: int = -1
+    rows: list[dict[str, float]] = field(default_factory=list)
+
+
+class Trainer:
+    """One run of a rollout algorithm in ``out``; :meth:`train` runs it to the budget and
+    evaluates the best policy on the test bank."""
+
+    def __init__(
+        self,
+        config: TrainConfig,
+        out: str | Path,
+        resume: bool = False,
+        progress: bool = True,
+        log: Log = print,
+    ) -> None:
+        cls = algorithm_class(config.algo)
+        if not issubclass(cls, RolloutAlgorithm):
+            raise ValueError(f"{config.algo} is not trained on rollouts; use cac.algos.train")
+        self.config, self.run, self.progress, self.log = config, RunPaths.of(out), progress, log
+        prepare_run_dir(self.run, config, resume)
+        seeds = streams(config.seed)
+        self.system = make_system(config.system)
+        self.state = RunState()
+        self.generators = {
+            name: torch.Generator().manual_seed(seeds[name]) for name in ("actions", "ppo", "cmg")
+        }
+        torch.manual_seed(seeds["networks"])
+        self.algorithm = cls(config, self.system, self.generators)
+        c = config.ppo
+        self.env = TrackingEnv(self.system, c.num_envs, reward_fn=self.algorithm.reward())
+        self.buffer = RolloutBuffer(c.rollout_steps, c.num_envs, self.system.n, self.system.m)
+        self.validation = make_bank(self.system, "validation")
+        if resume and self.run.checkpoint.is_file():
+            self._load_checkpoint(self.run.checkpoint)
+            self.log(
+                f"resumed {self.run.root} at update {self.state.iteration} "
+                f"({self.state.env_steps} env-steps)"
+            )
+        else:
+            if cls.fits_dynamics:
+                self._pretrain_dynamics()
+            self.env.reset(seeds["env"])
+        self._tensorboard = self._open_tensorboard()
+
+    @property
+    def out(self) -> Path:
+        return self.run.root
+
+    def _pretrain_dynamics(self) -> None:
+        result, learned, steps, seconds = fit_model(self.config, self.progress)
+        # Wall-clock figures of a run are end to end: the model fit is part of its cost.
+        self.state.wall_seconds += seconds
+        save_dynamics(self.run.dynamics, self.config.cac.dynamics, result)
+        self.algorithm.attach_model(learned)
+        self.state.env_steps += steps
+        self.log(
+            f"dynamics: held-out MSE {result.metrics['heldout_mse']:.3g} "
+            f"({steps} simulated steps, counted in the budget)"
+        )
+
+    def _validate(self) -> float:
+        policy = self.algorithm.policy
+        result = evaluate(self.system, PolicyController(policy), self.validation)
+        policy.train()
+        return result.mauc_mean
+
+    def train(self, max_updates: int | None = None) -> dict[str, Any]:
+        """Train to the budget (or ``max_updates`` more updates, to simulate an interruption)."""
+        c, s = self.config, self.state
+        per_update = c.steps_per_update
+        bar = tqdm(
+            total=c.total_steps,
+            initial=s.env_steps,
+            unit="step",
+            unit_scale=True,
+            desc=f"{c.algo} {c.system} seed {c.seed}",
+            disable=not self.progress,
+        )
+        done_now = 0
+        with num_threads(c.threads):
+            while s.env_steps + per_update <= c.total_steps:
+                if max_updates is not None and done_now >= max_updates:
+                    bar.close()
+                    return {"interrupted": True, "iteration": s.iteration}
+                start = time.perf_counter()
+                row = self._update()
+                s.wall_seconds += time.perf_counter() - start
+                row["wall_seconds"] = s.wall_seconds
+                last = s.env_steps + per_update > c.total_steps
+                if s.iteration % c.eval_every == 0 or last:
+                    row["validation_mauc"] = self._validate()
+                    if row["validation_mauc"] < s.best_mauc:
+                        s.best_mauc, s.best_iteration = row["validation_mauc"], s.iteration
+                        extra = {"iteration": s.iteration, "validation_mauc": s.best_mauc}
+                        self.algorithm.save_best(self.run, extra)
+                s.rows.append(row)
+                self._write_metrics()
+                if s.iteration % c.checkpoint_every == 0 or last:
+                    self._save_checkpoint()
+                done_now += 1
+                bar.update(per_update)
+                post = {"steps/s": f"{s.env_steps / max(s.wall_seconds, 1e-9):.3g}"}
+                validated = [r["validation_mauc"] for r in s.rows if "validation_mauc" in r]
+                if validated:
+                    post["val MAUC"] = f"{validated[-1]:.3f}"
+                    post["best"] = f"{s.best_mauc:.3f}"
+                bar.set_postfix(post)
+        bar.close()
+        if self._tensorboard is not None:
+            self._tensorboard.close()
+        if s.iteration == 0 or s.best_iteration < 0:
+            raise ValueError(
+                f"total_steps {c.total_steps} leaves no PPO update "
+                f"(one needs {per_update} steps after {s.env_steps} already spent)"
+            )
+        return self.finish()
+
+    def _update(self) -> dict[str, float]:
+        s = self.state
+        policy = self.algorithm.policy
+        rollout = collect(self.env, policy, self.buffer, self.generators["actions"])
+        s.env_steps += rollout.steps
+        row: dict[str, float] = {"iteration": s.iteration + 1, "env_steps": s.env_steps}
+        rollout, prepared = self.algorithm.prepare(rollout, s.iteration)
+        row.update(prepared)
+        row["reward_mean"] = float(rollout.rewards.mean())
+        row["terminated_fraction"] = float(rollout.terminated.float().mean())
+        row.update(self.algorithm.update(rollout))
+        s.iteration += 1
+        return row
+
+    def _write_metrics(self) -> None:
+        frame = pd.DataFrame(self.state.rows)
+        atomic_write(self.run.metrics, lambda p: frame.to_csv(p, index=False))
+        if self._tensorboard is not None:
+            row = self.state.rows[-1]
+            for name, value in row.items():
+                if name not in ("iteration", "env_steps"):
+                    self._tensorboard.add_scalar(name, value, row["env_steps"])
+            self._tensorboard.flush()
+
+    def _open_tensorboard(self) -> Any:
+        """A TensorBoard writer when the ``tensorboard`` package is installed, else None."""
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:
+            return None
+        # purge_step drops events a killed run wrote after its last checkpoint.
+        return SummaryWriter(str(self.run.tensorboard), purge_step=self.state.env_steps)
+
+    def _save_checkpoint(self) -> None:
+        s = self.state
+        parts = self.algorithm.state_dict()
+        clash = sorted(set(parts) & set(LOOP_KEYS))
+        if clash:
+            raise RuntimeError(f"{type(self.algorithm).__name__} checkpoints the loop's {clash}")
+        payload = {
+            "config": to_dict(self.config),
+            "run": {
+                "iteration": s.iteration,
+                "env_steps": s.env_steps,
+                "wall_seconds": s.wall_seconds,
+                "best_mauc": s.best_mauc,
+                "best_iteration": s.best_iteration,
+                "rows": s.rows,
+            },
+            "env": self.env.state_dict(),
+            "generators": {k: g.get_state() for k, g in self.generators.items()},
+            **parts,
+        }
+        save_payload(self.run.checkpoint, CHECKPOINT_KIND, payload)
+
+    def _load_checkpoint(self, path: Path) -> None:
+        payload = load_checkpoint(path)
+        if payload["config"] != to_dict(self.config):
+            raise ValueError(f"{path} was written by a run with a different config")
+        run = payload["run"]
+        self.state = RunState(
+            run["iteration"],
+            run["env_steps"],
+            run["wall_seconds"],
+            run["best_mauc"],
+            run["best_iteration"],
+            list(run["rows"]),
+        )
+        try:
+            self.algorithm.load_state_dict(payload)
+            self.env.load_state_dict(payload["env"])
+            for name, g in self.generators.items():
+                g.set_state(payload["generators"][name])
+        except (KeyError, RuntimeError, ValueError) as e:
+            raise ValueError(f"{path} does not match this run ({e})") from None
+        if self.algorithm.fits_dynamics:
+            self.algorithm.attach_model(load_dynamics(self.run.dynamics))
+
+    def finish(self) -> dict[str, Any]:
+        """Evaluate the best policy on the test bank; write test/ and summary.json."""
+        summary = final_evaluation(self.run, self.config, type(self.algorithm))
+        summary.update(
+            env_steps=self.state.env_steps,
+            updates=self.state.iteration,
+            wall_seconds=self.state.wall_seconds,
+            env_steps_per_s=self.state.env_steps / max(self.state.wall_seconds, 1e-9),
+            best_iteration=self.state.best_iteration,
+            validation_mauc=self.state.best_mauc,
+        )
+        write_json(self.run.summary, summary)
+        return summary
+
+
+def fit_run(
+    config: TrainConfig,
+    out: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    log: Log = print,
+) -> dict[str, Any]:
+    """A run of a :class:`~cac.algos.base.FittedAlgorithm` (LQR, SD-LQR).
+
+    Writes config.json, dynamics/ where the algorithm fits a model (its data counted in
+    ``env_steps``), what the algorithm fits, test/ and summary.json, so that ``cac eval``
+    treats the directory like any other run. Resuming refits (the fit is deterministic).
+    """
+    cls = algorithm_class(config.algo)
+    if not issubclass(cls, FittedAlgorithm):
+        raise ValueError(f"{config.algo} is trained on rollouts; use cac.algos.train")
+    run = RunPaths.of(out)
+    prepare_run_dir(run, config, resume)
+    start = time.perf_counter()
+    system = make_system(config.system)
+    algorithm = cls(config, system, {})
+    fit, steps = None, 0
+    with num_threads(config.threads):
+        if cls.fits_dynamics:
+            fit, learned, steps, _ = fit_model(config, progress)
+            save_dynamics(run.dynamics, config.cac.dynamics, fit)
+            log(f"dynamics: held-out MSE {fit.metrics['heldout_mse']:.3g}")
+            algorithm.attach_model(learned)
+        algorithm.fit(run, fit, log)
+    wall = time.perf_counter() - start
+    summary = final_evaluation(run, config, cls)
+    summary.update(env_steps=steps, wall_seconds=wall, env_steps_per_s=None)
+    write_json(run.summary, summary)
+    return summary
+
+
+def train(
+    config: TrainConfig,
+    out: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    log: Log = print,
+) -> dict[str, Any]:
+    """Run ``config`` (any registered algorithm) in ``out``; returns the final summary."""
+    if issubclass(algorithm_class(config.algo), RolloutAlgorithm):
+        return Trainer(config, out, resume=resume, progress=progress, log=log).train()
+    return fit_run(config, out, resume=resume, progress=progress, log=log)

@@ -1,0 +1,46 @@
+"""LQR and SD-LQR on the learned model (SPEC §9): controllers fitted once, no rollouts."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from cac.algos.base import FittedAlgorithm
+from cac.algos.config import TrainConfig
+from cac.algos.fit_dynamics import FitResult, load_dynamics
+from cac.control.lqr import LQRController
+from cac.control.sdlqr import SDLQRController, fit_sdc, load_sdc, save_sdc
+from cac.eval.controllers import Controller
+from cac.rundir import RunPaths
+
+
+class LQRAlgorithm(FittedAlgorithm):
+    """δu = −K e with K from the CARE of the learned model linearised at the reference."""
+
+    fits_dynamics = True
+
+    def fit(self, run: RunPaths, fit: FitResult | None, log: Callable[[str], None]) -> None:
+        """Nothing beyond the model: the gains are solved while the controller runs."""
+
+    @classmethod
+    def load_controller(cls, run: RunPaths, config: TrainConfig) -> Controller:
+        return LQRController(load_dynamics(run.dynamics), config.lqr)
+
+
+class SDLQRAlgorithm(FittedAlgorithm):
+    """LQR on a learned state-dependent factorisation f̂(x) − f̂(x*) ≈ A_f(x, x*) e."""
+
+    fits_dynamics = True
+
+    def fit(self, run: RunPaths, fit: FitResult | None, log: Callable[[str], None]) -> None:
+        if fit is None:
+            raise RuntimeError("SD-LQR needs the dynamics fit's training states")
+        c = self.config.sd_lqr
+        sdc, metrics = fit_sdc(
+            self.model(), fit.train_states, c.hidden, c.steps, c.batch, c.lr, self.config.seed
+        )
+        save_sdc(run.sdc, sdc, metrics)
+        log(f"SD-LQR factorisation: held-out relative error {metrics}")
+
+    @classmethod
+    def load_controller(cls, run: RunPaths, config: TrainConfig) -> Controller:
+        return SDLQRController(load_dynamics(run.dynamics), load_sdc(run.sdc), config.sd_lqr)

@@ -1,0 +1,55 @@
+"""PPO (the baseline): the shared PPO core on the reward 1/(1 + ‖δx‖) (SPEC §5, §8)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from cac.algos.base import Generators, RolloutAlgorithm
+from cac.algos.config import TrainConfig
+from cac.eval.controllers import Controller
+from cac.models.policy import (
+    Critic,
+    GaussianPolicy,
+    PolicyConfig,
+    PolicyController,
+    load_policy,
+    save_policy,
+)
+from cac.rl.ppo import PPO
+from cac.rl.storage import Rollout
+from cac.rundir import RunPaths
+from cac.systems.base import ControlAffineSystem
+
+
+class PPOAlgorithm(RolloutAlgorithm):
+    """A Gaussian actor and a critic updated by clipped PPO on every rollout."""
+
+    def __init__(
+        self, config: TrainConfig, system: ControlAffineSystem, generators: Generators
+    ) -> None:
+        super().__init__(config, system, generators)
+        c = config.ppo
+        self.policy: GaussianPolicy = GaussianPolicy(
+            PolicyConfig(config.system, c.actor_hidden, c.init_std), system
+        )
+        self.ppo = PPO(self.policy, Critic(system, c.critic_hidden), c)
+
+    def update(self, rollout: Rollout) -> dict[str, float]:
+        return self.ppo.update(rollout, self.generators["ppo"])
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"ppo": self.ppo.state_dict()}
+
+    def load_state_dict(self, payload: dict[str, Any]) -> None:
+        self.ppo.load_state_dict(payload["ppo"])
+
+    def save_best(self, run: RunPaths, extra: dict[str, Any]) -> None:
+        save_policy(run.policy, self.policy, extra)
+
+    @classmethod
+    def load_policy(cls, run: RunPaths, config: TrainConfig) -> GaussianPolicy:
+        return load_policy(run.policy)
+
+    @classmethod
+    def load_controller(cls, run: RunPaths, config: TrainConfig) -> Controller:
+        return PolicyController(cls.load_policy(run, config))

@@ -1,0 +1,130 @@
+"""Run directories as a format to read: config, controller, evaluation, finished runs.
+
+Everything that uses a trained run (``cac eval``, robustness, sim-to-real, export, the
+report) goes through this module; none of them imports the training loop. The files are
+named in :mod:`cac.rundir`.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from cac.algos.config import TrainConfig, from_dict
+from cac.algos.methods import method_of
+from cac.algos.registry import algorithm_class
+from cac.eval.banks import make_bank
+from cac.eval.controllers import Controller
+from cac.eval.perturb import Perturbation
+from cac.eval.scoring import score
+from cac.rundir import RunPaths
+from cac.systems import make_system
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} is not valid JSON ({e})") from None
+
+
+def load_run_config(run_dir: str | Path) -> TrainConfig:
+    """The resolved config a run was trained with (``config.json``), validated."""
+    run = RunPaths.of(run_dir)
+    if not run.config.is_file():
+        raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
+    try:
+        return from_dict(TrainConfig, _read_json(run.config))
+    except ValueError as e:
+        raise ValueError(f"{run.config}: {e}") from None
+
+
+def load_controller(run_dir: str | Path, config: TrainConfig | None = None) -> Controller:
+    """The controller a run directory holds: its best policy, or LQR on its model, ..."""
+    config = config or load_run_config(run_dir)
+    return algorithm_class(config.algo).load_controller(RunPaths.of(run_dir), config)
+
+
+def load_policy_network(run_dir: str | Path, config: TrainConfig | None = None) -> Any:
+    """The policy network of a run (for export), or None where its controller has none."""
+    config = config or load_run_config(run_dir)
+    return algorithm_class(config.algo).load_policy(RunPaths.of(run_dir), config)
+
+
+def evaluate_run(
+    run_dir: str | Path,
+    bank: str = "test",
+    write: bool = False,
+    perturbation: Perturbation | None = None,
+) -> dict[str, Any]:
+    """MAUC mean and 95% CI of a run's controller on ``bank``, and its inference time.
+
+    With ``perturbation`` the plant (not the reference, not the controller's model) is
+    perturbed; see :mod:`cac.eval.perturb`. With ``write`` the tables and the tracking plot
+    go to ``run_dir/bank/``.
+    """
+    run = RunPaths.of(run_dir)
+    config = load_run_config(run_dir)
+    system = make_system(config.system)
+    controller = load_controller(run_dir, config)
+    return {
+        **config.identity(),
+        **score(
+            system,
+            controller,
+            make_bank(system, bank),
+            perturbation,
+            out=run.evaluation(bank) if write else None,
+            title=f"{config.system}: {config.algo}, seed {config.seed}",
+        ),
+    }
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """A finished run: where it is, what it is, and its ``summary.json``."""
+
+    path: Path
+    config: TrainConfig
+    summary: dict[str, Any]
+
+    @property
+    def paths(self) -> RunPaths:
+        return RunPaths.of(self.path)
+
+    @property
+    def system(self) -> str:
+        return self.config.system
+
+    @property
+    def method(self) -> str:
+        return method_of(self.config)
+
+    @property
+    def seed(self) -> int:
+        return self.config.seed
+
+    @property
+    def preset(self) -> str:
+        return self.config.preset
+
+    @property
+    def total_steps(self) -> int:
+        return self.config.total_steps
+
+
+def find_runs(root: str | Path) -> tuple[list[RunRecord], list[Path]]:
+    """Finished runs under ``root`` and the run directories that have not finished."""
+    runs, unfinished = [], []
+    for config_path in sorted(Path(root).rglob("config.json")):
+        path = config_path.parent
+        if path.name == "dynamics":
+            continue
+        run = RunPaths.of(path)
+        if not run.summary.is_file():
+            unfinished.append(path)
+            continue
+        runs.append(RunRecord(path, load_run_config(path), _read_json(run.summary)))
+    return runs, unfinished

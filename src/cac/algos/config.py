@@ -169,7 +169,8 @@ def from_dict(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
     values = {}
     for name, raw in data.items():
         hint = hints[name]
-        if dataclasses.is_dataclass(hint):
+        # A nested config class (is_dataclass alone would also accept an instance).
+        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
             values[name] = from_dict(hint, raw, f"{prefix}{name}.")
         else:
             values[name] = _coerce(hint, raw, f"{prefix}{name}")

@@ -14,7 +14,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import Tensor, nn
@@ -56,6 +56,11 @@ class MetricConfig:
 
 class MetricGenerator(nn.Module):
     """M_χ: x: (N, n) → Gaussian over Ŵ: (N, n, n); W = ŴᵀŴ + w_lb·I (SPEC §7)."""
+
+    # Registered buffers, declared so that they type as tensors rather than modules.
+    x_center: Tensor
+    x_scale: Tensor
+    eye: Tensor
 
     def __init__(
         self, config: MetricConfig, x_min: Tensor | None = None, x_max: Tensor | None = None
@@ -115,6 +120,7 @@ class MetricGenerator(nn.Module):
 
         def sample(x_: Tensor) -> Tensor:
             mean, log_std = self.distribution(x_)
+            assert log_std is not None  # a stochastic CMG always has a log-std head
             return self.W_from(mean + log_std.exp() * noise)
 
         return sample
@@ -147,4 +153,8 @@ def save_metric(
 
 def load_metric(path: str | Path) -> MetricGenerator:
     """The CMG saved by :func:`save_metric`, with clear errors for a missing or foreign file."""
-    return load_network(path, "cac-metric", "metric", lambda c: MetricGenerator(MetricConfig(**c)))
+    # load_network returns what the builder made, here a MetricGenerator.
+    return cast(
+        MetricGenerator,
+        load_network(path, "cac-metric", "metric", lambda c: MetricGenerator(MetricConfig(**c))),
+    )

@@ -11,7 +11,7 @@ that pair and applies δu = −R⁻¹B̂ᵀP e.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import Tensor, nn
@@ -28,6 +28,10 @@ from cac.systems.base import ControlAffineSystem
 
 class SDCFactorisation(nn.Module):
     """(x, x*) → A_f: (N, n, n) and B_f: (N, m, n, n), scaled to the model's units."""
+
+    # Registered buffers, declared so that they type as tensors rather than modules.
+    A_scale: Tensor
+    B_scale: Tensor
 
     def __init__(
         self, system: ControlAffineSystem, xdot_scale: Tensor, hidden: tuple[int, ...]
@@ -145,4 +149,5 @@ def load_sdc(path: str | Path) -> SDCFactorisation:
         system = make_system(config["system"])
         return SDCFactorisation(system, torch.ones(system.n), tuple(config["hidden"]))
 
-    return load_network(path, "cac-sdc", "SD-LQR factorisation", build)
+    # load_network returns what build() made, an SDCFactorisation.
+    return cast(SDCFactorisation, load_network(path, "cac-sdc", "SD-LQR factorisation", build))

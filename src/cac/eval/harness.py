@@ -54,8 +54,10 @@ def rollout(
 ) -> Rollout:
     """Run ``controller`` deterministically over every episode of ``bank`` as one batch."""
     env, obs = bank_env(system, bank)
+    assert env.state is not None  # bank_env placed every episode
     length = env.state.length
-    xs, x_refs, us = [obs.x], [obs.x_ref], []
+    xs, x_refs = [obs.x], [obs.x_ref]
+    us: list[Tensor] = []
     errors = [system.state_error(obs.x, obs.x_ref).norm(dim=-1)]
     alive = torch.ones(bank.episodes, dtype=torch.bool)
     steps = torch.zeros(bank.episodes, dtype=torch.long)

@@ -89,7 +89,9 @@ class DisturbedSystem(ControlAffineSystem):
     """
 
     def __init__(self, base: ControlAffineSystem, bound: float, kind: str, seed: int) -> None:
-        self.Params = type(base.params)
+        # Params is a ClassVar of each system class; a disturbed system takes its base's per
+        # instance (mypy forbids assigning a ClassVar through an instance).
+        self.Params = type(base.params)  # type: ignore[misc]
         super().__init__(base.params, spec=base.spec)
         self.base, self.bound, self.kind = base, bound, kind
         self.generator = torch.Generator().manual_seed(seed)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from functools import partial
 from pathlib import Path
 
 import matplotlib
@@ -59,9 +60,8 @@ def save_figure(
     base = Path(path).with_suffix("")
     try:
         return [
-            atomic_write(
-                base.with_suffix(f".{ext}"), lambda p, e=ext: fig.savefig(p, format=e, dpi=dpi)
-            )
+            # partial binds ext now (a lambda with a default argument defeats type inference).
+            atomic_write(base.with_suffix(f".{ext}"), partial(fig.savefig, format=ext, dpi=dpi))
             for ext in formats
         ]
     finally:

@@ -242,7 +242,7 @@ def figure6(runs: list[RunRecord], out: Path) -> list[Path]:
         spec = make_system(system).spec
         a, b = (spec.state_names[i] for i in spec.position_idx[:2])
         drawn_reference = False
-        chosen = {}
+        chosen: dict[str, RunRecord] = {}
         for r in sorted((r for r in runs if r.system == system), key=lambda r: r.seed):
             chosen.setdefault(r.method, r)
         for method in _ordered(chosen, METHOD_ORDER):

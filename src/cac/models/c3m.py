@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import Tensor, nn
@@ -78,6 +78,8 @@ def save_c3m(
 
 
 def load_c3m(path: str | Path) -> C3MController:
-    return load_network(
-        path, "cac-c3m", "C3M controller", lambda c: C3MController(C3MNetConfig(**c))
+    # load_network returns what the builder made, here a C3MController.
+    return cast(
+        C3MController,
+        load_network(path, "cac-c3m", "C3M controller", lambda c: C3MController(C3MNetConfig(**c))),
     )

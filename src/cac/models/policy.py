@@ -12,7 +12,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import Tensor, nn
@@ -30,6 +30,14 @@ class ObservationEncoder(nn.Module):
     x̃ and x̃* are scaled by the box X, the tracking error e = x − x* (angles wrapped) by Xₑ, and
     u* by U, so that every feature is of order one.
     """
+
+    # Registered buffers, declared so that they type as tensors rather than modules.
+    x_center: Tensor
+    x_scale: Tensor
+    e_scale: Tensor
+    u_center: Tensor
+    u_scale: Tensor
+    wrapped: Tensor
 
     def __init__(self, system: ControlAffineSystem) -> None:
         super().__init__()
@@ -89,8 +97,9 @@ class GaussianPolicy(nn.Module):
         self.encoder = ObservationEncoder(system)
         self.net = mlp(self.encoder.features, config.hidden, system.m)
         # A small last layer starts the policy near δu = 0, the open-loop reference.
-        nn.init.orthogonal_(self.net[-1].weight, gain=0.01)
-        nn.init.zeros_(self.net[-1].bias)
+        last = cast(nn.Linear, self.net[-1])  # mlp() ends in a Linear layer
+        nn.init.orthogonal_(last.weight, gain=0.01)
+        nn.init.zeros_(last.bias)
         self.log_std = nn.Parameter(torch.full((system.m,), math.log(config.init_std)))
 
     def mean(self, x: Tensor, x_ref: Tensor, u_ref: Tensor, t: Tensor) -> Tensor:
@@ -141,4 +150,8 @@ def save_policy(
 
 def load_policy(path: str | Path) -> GaussianPolicy:
     """The actor saved by :func:`save_policy`, with clear errors for a missing or foreign file."""
-    return load_network(path, "cac-policy", "policy", lambda c: GaussianPolicy(PolicyConfig(**c)))
+    # load_network returns what the builder made, here a GaussianPolicy.
+    return cast(
+        GaussianPolicy,
+        load_network(path, "cac-policy", "policy", lambda c: GaussianPolicy(PolicyConfig(**c))),
+    )

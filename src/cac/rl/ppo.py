@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple, cast
 
 import torch
 from torch import Tensor, nn
@@ -224,10 +224,11 @@ class PPO:
         }
 
     def load_state_dict(self, state: dict[str, object]) -> None:
-        self.policy.load_state_dict(state["policy"])
-        self.critic.load_state_dict(state["critic"])
-        self.actor_optimiser.load_state_dict(state["actor_optimiser"])
-        self.critic_optimiser.load_state_dict(state["critic_optimiser"])
+        # Each entry is the state dict that :meth:`state_dict` wrote for it.
+        self.policy.load_state_dict(cast(dict[str, Any], state["policy"]))
+        self.critic.load_state_dict(cast(dict[str, Any], state["critic"]))
+        self.actor_optimiser.load_state_dict(cast(dict[str, Any], state["actor_optimiser"]))
+        self.critic_optimiser.load_state_dict(cast(dict[str, Any], state["critic_optimiser"]))
 
 
 def _explained_variance(ppo: PPO, rollout: Rollout, returns: Tensor) -> float:

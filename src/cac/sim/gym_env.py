@@ -8,7 +8,7 @@ actions are δu, and the environment applies u = clip_U(u* + δu). Registered id
 
 from __future__ import annotations
 
-from typing import Any, ClassVar
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -28,10 +28,10 @@ def observation_space(system: ControlAffineSystem) -> spaces.Dict:
     covers X₀ + Xₑ (wrapped angles stay in [0, 2π]).
     """
     n, m = system.n, system.m
-    x_lo = torch.minimum(system.x_min, system.x0_min + system.xe_min)
-    x_hi = torch.maximum(system.x_max, system.x0_max + system.xe_max)
-    x_lo = torch.where(system.wrapped_mask, system.x_min, x_lo).numpy()
-    x_hi = torch.where(system.wrapped_mask, system.x_max, x_hi).numpy()
+    lo = torch.minimum(system.x_min, system.x0_min + system.xe_min)
+    hi = torch.maximum(system.x_max, system.x0_max + system.xe_max)
+    x_lo = torch.where(system.wrapped_mask, system.x_min, lo).numpy()
+    x_hi = torch.where(system.wrapped_mask, system.x_max, hi).numpy()
     x_ref_lo, x_ref_hi = system.x_min.numpy(), system.x_max.numpy()
     return spaces.Dict(
         {
@@ -60,7 +60,8 @@ def _as_system(system: str | ControlAffineSystem) -> ControlAffineSystem:
 class TrackingGymEnv(gym.Env):
     """One tracking episode at a time; reward 1/(1 + ‖x − x*‖) unless another is given."""
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    # gymnasium declares metadata a plain attribute, which a ClassVar may not override.
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012
 
     def __init__(self, system: str | ControlAffineSystem = "car", reference_pool: int = 1024):
         self.system = _as_system(system)
@@ -103,7 +104,8 @@ class TrackingVectorEnv(VectorEnv):
     ``infos["_final_obs"]`` marks the environments that were reset.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"autoreset_mode": AutoresetMode.SAME_STEP}
+    # gymnasium declares metadata a plain attribute, which a ClassVar may not override.
+    metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP}  # noqa: RUF012
 
     def __init__(
         self, num_envs: int = 1, system: str | ControlAffineSystem = "car", **kwargs: Any

@@ -8,7 +8,7 @@ reached its bound → clip to X → error and reward of the new state against x*
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import torch
 from torch import Tensor
@@ -188,6 +188,8 @@ class TrackingEnv:
         self._starts = None
 
     def _episode_starts(self, ref: Tensor, x_err: Tensor) -> _Starts:
+        # Callers reach this only once a bank is set (given, resampled or checked by reset_to).
+        assert self.bank is not None
         x_ref0, u_ref0 = self.bank.x[ref, 0], self.bank.u[ref, 0]
         x0 = self.system.wrap(x_ref0 + x_err)
         return _Starts(ref, x0, x_ref0, u_ref0, self.bank.length[ref])
@@ -196,6 +198,7 @@ class TrackingEnv:
         """The next ``count`` random episode starts, taken from a queue refilled in bulk."""
         if self._starts is None or self._next_start + count > self._starts.ref.shape[0]:
             size = max(count, self.num_envs, 256)
+            assert self.bank is not None  # reset() resamples the pool before drawing starts
             ref = torch.randint(self.bank.size, (size,), generator=self.generator)
             s = self.system
             x_err = uniform(s.xe_min, s.xe_max, size, self.generator)
@@ -237,6 +240,8 @@ class TrackingEnv:
         """Everything needed to continue exactly where the environment is (for resuming runs)."""
         if self.state is None:
             raise RuntimeError("call reset() before saving the environment")
+        # A reset sets the bank and the observation together with the state.
+        assert self.bank is not None and self._obs is not None
         return {
             "generator": self.generator.get_state(),
             "bank": {"x": self.bank.x, "u": self.bank.u, "length": self.bank.length},
@@ -248,18 +253,19 @@ class TrackingEnv:
 
     def load_state_dict(self, state: dict[str, object]) -> None:
         """Restore a :meth:`state_dict` of an environment of the same system and size."""
-        sim = SimState(*state["state"])
+        # The value types are those :meth:`state_dict` wrote.
+        sim = SimState(*cast(list[Tensor], state["state"]))
         if sim.x.shape != (self.num_envs, self.system.n):
             raise ValueError(
                 f"saved environment has states {tuple(sim.x.shape)}, "
                 f"expected ({self.num_envs}, {self.system.n})"
             )
-        self.generator.set_state(state["generator"])
-        self.bank = ReferenceBank(**state["bank"])
-        self.state, self._obs = sim, Observation(*state["obs"])
-        starts = state["starts"]
+        self.generator.set_state(cast(Tensor, state["generator"]))
+        self.bank = ReferenceBank(**cast(dict[str, Tensor], state["bank"]))
+        self.state, self._obs = sim, Observation(*cast(list[Tensor], state["obs"]))
+        starts = cast(list[Tensor] | None, state["starts"])
         self._starts = None if starts is None else _Starts(*starts)
-        self._next_start = int(state["next_start"])
+        self._next_start = int(cast(int, state["next_start"]))
 
     def observation(self) -> Observation:
         """The current observation."""
@@ -271,6 +277,8 @@ class TrackingEnv:
         """Apply u = clip_U(u*ₖ + δu) in every environment. delta_u: (N, m), finite."""
         if self.state is None:
             raise RuntimeError("call reset() before step()")
+        # A reset sets the bank and the observation together with the state.
+        assert self.bank is not None and self._obs is not None
         delta_u = check_action(delta_u, self.num_envs, self.system.m)
         tr = transition(
             self.system, self.bank, self.state, self._obs.u_ref, delta_u, self.reward_fn

@@ -82,6 +82,43 @@ def test_runtime_clamps_to_U_and_checks_its_inputs(tmp_path):
         load(out, system="pvtol")
 
 
+def test_runtime_refuses_non_finite_inputs(tmp_path):
+    from cac.deploy import load
+
+    run, _, _ = _run(tmp_path, "car")
+    out = tmp_path / "car.onnx"
+    assert main(["export", str(run), "--out", str(out)]) == 0
+    controller = load(out)
+    x, u_ref = np.array([0.0, 0.1, 0.0, 1.5]), np.array([0.0, 0.0])
+    for bad in (float("nan"), float("inf"), -float("inf"), 1e39):  # 1e39 is inf as float32
+        with pytest.raises(ValueError, match=r"^x is not finite: \[(nan|-?inf), 0\.1, 0, 1\.5\]"):
+            controller.control(np.where([True, False, False, False], bad, x), x, u_ref, 0.0)
+        with pytest.raises(ValueError, match=r"^x_ref is not finite"):
+            controller.control(x, np.where([False, False, True, False], bad, x), u_ref, 0.0)
+        with pytest.raises(ValueError, match=r"^u_ref is not finite"):
+            controller.control(x, x, [0.0, bad], 0.0)
+        with pytest.raises(ValueError, match=r"^t is not finite"):
+            controller.control(x, x, u_ref, bad)
+    batch = np.zeros((5, 4))
+    batch[3, 2] = np.nan
+    with pytest.raises(ValueError, match=r"x is not finite: \[0, 0, nan, 0\] in state\(s\) \[3\]"):
+        controller.control(batch, np.zeros((5, 4)), np.zeros((5, 2)), np.zeros(5))
+
+
+def test_runtime_refuses_a_non_finite_output(tmp_path):
+    from cac.deploy import load
+
+    run, net, _ = _run(tmp_path, "car")
+    with torch.no_grad():  # a corrupt model: every output is NaN whatever the input
+        net.net[-1].weight.fill_(float("nan"))
+    save_policy(run / "policy.pt", net)
+    out = tmp_path / "corrupt.onnx"
+    assert main(["export", str(run), "--out", str(out)]) == 0
+    x = np.array([0.0, 0.0, 0.0, 1.5])
+    with pytest.raises(RuntimeError, match="the controller's output is not finite"):
+        load(out).control(x, x, [0.0, 0.0], 0.0)
+
+
 def test_export_refuses_runs_without_a_policy(tmp_path, capsys):
     run = tmp_path / "lqr"
     run.mkdir()

@@ -6,7 +6,7 @@ import pytest
 
 from cac.cli import main
 from cac.ros2.core import TrackingCore, yaw_from_quaternion
-from cac.ros2.node import TrackingNode
+from cac.ros2.node import NodeParameters, TrackingNode, declare_parameters
 from cac.ros2.node import main as node_main
 from cac.ros2.reference import ReferenceFile, load_reference, save_reference
 
@@ -38,6 +38,7 @@ class TwistStamped:
 class FakeNode:
     def __init__(self):
         self.published, self.subscriptions, self.timers = [], {}, []
+        self.declared, self.overrides = [], {}  # parameters: (name, default) in order; values
 
     def create_publisher(self, kind, topic, depth):
         node = self
@@ -57,14 +58,18 @@ class FakeNode:
     def get_clock(self):
         return SimpleNamespace(now=lambda: SimpleNamespace(to_msg=lambda: "stamp"))
 
+    def declare_parameter(self, name, default):
+        self.declared.append((name, default))
+        return SimpleNamespace(value=self.overrides.get(name, default))
+
 
 MESSAGES = SimpleNamespace(
     Twist=Twist, TwistStamped=TwistStamped, Odometry=object, PoseStamped=object
 )
 
 
-def _odometry(x, y, yaw):
-    q = SimpleNamespace(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
+def _odometry(x, y, yaw, q=None):
+    q = q or SimpleNamespace(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
     pose = SimpleNamespace(position=SimpleNamespace(x=x, y=y), orientation=q)
     return SimpleNamespace(pose=SimpleNamespace(pose=pose))
 
@@ -133,6 +138,98 @@ def test_node_stops_when_the_reference_ends():
     for _ in range(3):
         node.timers[0][1]()
     assert [m.linear.x for _, m in node.published] == [0.11, 0.11, 0.0]
+
+
+def _command(node):
+    msg = node.published[-1][1]
+    return msg.linear.x, msg.angular.z
+
+
+@pytest.mark.parametrize(
+    ("p_x", "quaternion"),
+    [
+        (math.nan, None),
+        (math.inf, None),
+        (-1.5, SimpleNamespace(x=0.0, y=0.0, z=math.nan, w=1.0)),
+        (-1.5, SimpleNamespace(x=0.0, y=0.0, z=math.inf, w=1.0)),  # atan2 → a finite 3π/4
+    ],
+)
+def test_node_publishes_zero_on_non_finite_odometry_and_recovers(p_x, quaternion):
+    clock, node = FakeClock(), FakeNode()
+    bound = TrackingNode(node, _core(clock), MESSAGES, dt=0.1)
+    tick = node.timers[0][1]
+    node.subscriptions["/odom"](_odometry(-1.5, 1.0, math.pi))
+    tick()
+    node.subscriptions["/odom"](_odometry(p_x, 1.0, math.pi, quaternion))
+    tick()
+    assert _command(node) == (0.0, 0.0)
+    tick()  # the bad pose is still the latest one
+    assert _command(node) == (0.0, 0.0)
+    node.subscriptions["/odom"](_odometry(-1.45, 1.0, math.pi + 0.1))
+    tick()
+    assert _command(node) == pytest.approx((0.06, 0.1))
+    core = bound.core
+    assert [row["status"] for row in core.log] == [
+        "tracking",
+        "non-finite odometry",
+        "non-finite odometry",
+        "tracking",
+    ]
+    assert core.nonfinite_inputs == 2 and core.failed_commands == 0
+    assert [row["k"] for row in core.log] == [0, 1, 1, 1] and core.k == 2  # k held, as when stale
+
+
+@pytest.mark.parametrize("failure", ["nan", "inf", "raise"])
+def test_node_publishes_zero_when_the_controller_fails(failure):
+    clock, node = FakeClock(), FakeNode()
+    core = _core(clock)
+    good = core.control
+    calls = []
+
+    def control(x, x_ref, u_ref, t):
+        calls.append(t)
+        if len(calls) != 2:
+            return good(x, x_ref, u_ref, t)
+        if failure == "raise":
+            raise RuntimeError("the controller's output is not finite")
+        return np.array([0.1, math.nan if failure == "nan" else math.inf])  # inf would clip to 1.82
+
+    core.control = control
+    TrackingNode(node, core, MESSAGES, dt=0.1)
+    node.subscriptions["/odom"](_odometry(-1.5, 1.0, math.pi))
+    commands = []
+    for _ in range(3):
+        node.timers[0][1]()
+        commands.append(_command(node))
+    assert commands == [(0.11, 0.2), (0.0, 0.0), (0.11, 0.2)]
+    status = "controller error" if failure == "raise" else "non-finite command"
+    assert [row["status"] for row in core.log] == ["tracking", status, "tracking"]
+    assert core.failed_commands == 1 and core.nonfinite_inputs == 0
+    assert calls == [0.0, 1 / 3, 1 / 3]  # the failed step is retried, not skipped
+    expected = "RuntimeError: the controller's output" if failure == "raise" else "u = [0.1, "
+    assert core.log[1]["error"].startswith(expected) and "error" not in core.log[0]
+
+
+def test_declare_parameters_reads_typed_values():
+    node = FakeNode()
+    node.overrides = {"model": "tb.onnx", "odom_timeout": 0.25, "stamped": True}
+    params = declare_parameters(node)
+    assert params == NodeParameters(model="tb.onnx", odom_timeout=0.25, stamped=True)
+    assert node.declared == [
+        ("model", ""),
+        ("reference", ""),
+        ("stamped", False),
+        ("odom_topic", "/odom"),
+        ("pose_topic", ""),
+        ("cmd_topic", "/cmd_vel"),
+        ("odom_timeout", 0.5),
+        ("log", ""),
+    ]
+
+
+def test_yaw_of_a_non_finite_quaternion_is_nan():
+    assert math.isnan(yaw_from_quaternion(0.0, 0.0, math.inf, 1.0))
+    assert math.isnan(yaw_from_quaternion(math.nan, 0.0, 0.0, 1.0))
 
 
 @pytest.mark.parametrize("suffix", [".npz", ".csv"])

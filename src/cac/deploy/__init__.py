@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from cac.deploy.export import INPUTS, METADATA_FORMAT, metadata_path
 
@@ -26,7 +27,7 @@ class OnnxController:
             raise RuntimeError(
                 'cac.deploy needs onnxruntime: pip install "contraction-actor-critic[deploy]"'
             ) from None
-        path = Path(path)
+        self.path = path = Path(path)
         meta_path = metadata_path(path)
         if not path.is_file() or not meta_path.is_file():
             raise FileNotFoundError(f"need {path} and its metadata {meta_path}")
@@ -46,9 +47,13 @@ class OnnxController:
             np.asarray(b, dtype=np.float32) for b in self.metadata["u_bounds"]
         )
 
-    def control(self, x, x_ref, u_ref, t) -> np.ndarray:
-        """Applied control u: (m,) for one state, (B, m) for a batch; clamped to U."""
-        arrays = {}
+    def control(self, x: ArrayLike, x_ref: ArrayLike, u_ref: ArrayLike, t: ArrayLike) -> np.ndarray:
+        """Applied control u: (m,) for one state, (B, m) for a batch; clamped to U.
+
+        Raises ValueError for an input that is not finite (NaN, ±inf, or beyond float32) and
+        RuntimeError if the graph's output is not, so that no NaN ever reaches an actuator.
+        """
+        arrays: dict[str, np.ndarray] = {}
         single = np.ndim(x) == 1
         for name, value in zip(INPUTS, (x, x_ref, u_ref, t), strict=True):
             a = np.asarray(value, dtype=np.float32)
@@ -60,14 +65,30 @@ class OnnxController:
                     f"{name} must have {self.sizes[name]} entries per state "
                     f"({self.metadata['system']}), got shape {np.shape(value)}"
                 )
+            # Checked after the float32 cast: a finite float64 beyond its range becomes inf.
+            if not np.isfinite(a).all():
+                raise ValueError(f"{name} is not finite: {_first_non_finite(a, single)}")
             arrays[name] = a
         batch = {a.shape[0] for a in arrays.values()}
         if len(batch) != 1:
             raise ValueError(f"inputs disagree on the batch size: {sorted(batch)}")
         feed = {name: a for name, a in arrays.items() if name in self.graph_inputs}
-        u = self.session.run(None, feed)[0]
+        u = np.asarray(self.session.run(None, feed)[0])
+        # Before the clamp: np.clip keeps NaN and would turn ±inf into a full-scale command.
+        if not np.isfinite(u).all():
+            raise RuntimeError(
+                f"the controller's output is not finite ({self.path} may be corrupt): "
+                f"{_first_non_finite(u, single)}"
+            )
         u = np.clip(u, self.u_min, self.u_max)
         return u[0] if single else u
+
+
+def _first_non_finite(a: np.ndarray, single: bool) -> str:
+    """The first row of the (B, k) array ``a`` holding a non-finite entry, for an error message."""
+    rows = np.flatnonzero(~np.isfinite(a).all(axis=1))
+    values = "[" + ", ".join(f"{v:.6g}" for v in a[rows[0]].tolist()) + "]"
+    return values if single else f"{values} in state(s) {rows[:8].tolist()}"
 
 
 def load(path: str | Path, system: str | None = None) -> OnnxController:

@@ -16,7 +16,13 @@ ControlFn = Callable[[np.ndarray, np.ndarray, np.ndarray, float], np.ndarray]
 
 
 def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
-    """Heading (rad) of a unit quaternion, in [0, 2π) as TurtleBot's θ."""
+    """Heading (rad) of a unit quaternion, in [0, 2π) as TurtleBot's θ; NaN if it is not finite.
+
+    atan2 of infinities is finite (atan2(inf, -inf) = 3π/4), so a corrupt quaternion would
+    otherwise become a plausible heading instead of being refused by :class:`TrackingCore`.
+    """
+    if not all(math.isfinite(c) for c in (x, y, z, w)):
+        return math.nan
     return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)) % (2 * math.pi)
 
 
@@ -25,8 +31,12 @@ class TrackingCore:
     """Follow ``reference`` with ``control``; one :meth:`tick` per control period dt.
 
     The reference starts at the first tick with fresh odometry. A tick publishes zero velocity
-    when odometry is older than ``odom_timeout`` seconds (or missing), after the reference has
+    when odometry is older than ``odom_timeout`` seconds (or missing), when the latest pose is
+    not finite, when the controller raises or returns a non-finite u, after the reference has
     ended, and on :meth:`shutdown`; otherwise the controller's u clamped to [u_min, u_max].
+    Like stale odometry, a refused pose or command holds the reference index k, so tracking
+    resumes where it stopped once a finite pose or command comes again. Every tick appends a
+    row to :attr:`log`; its ``status`` says which case it was.
     """
 
     control: ControlFn
@@ -39,7 +49,11 @@ class TrackingCore:
     odom_time: float | None = None
     k: int = 0
     started: bool = False
-    log: list[dict[str, float]] = field(default_factory=list)
+    nonfinite_inputs: int = 0
+    """Ticks that published zero because the latest pose was not finite."""
+    failed_commands: int = 0
+    """Ticks that published zero because the controller raised or returned a non-finite u."""
+    log: list[dict[str, float | str]] = field(default_factory=list)
 
     def on_odometry(self, p_x: float, p_y: float, theta: float) -> None:
         """Latest pose estimate (TurtleBot3 state x = [p_x, p_y, θ])."""
@@ -50,10 +64,15 @@ class TrackingCore:
         return self.odom_time is None or self.clock() - self.odom_time > self.odom_timeout
 
     def tick(self) -> np.ndarray:
-        """The command for this period: (m,)."""
+        """The command for this period: (m,), always finite."""
         zero = np.zeros_like(self.u_min)
-        if self.stale():
+        x = self.x
+        if x is None or self.stale():
             self._record(zero, "stale odometry")
+            return zero
+        if not np.isfinite(x).all():
+            self.nonfinite_inputs += 1
+            self._record(zero, "non-finite odometry")
             return zero
         self.started = True
         if self.k >= self.reference.steps:
@@ -61,8 +80,21 @@ class TrackingCore:
             return zero
         x_ref, u_ref = self.reference.x[self.k], self.reference.u[self.k]
         start = time.perf_counter()
-        u = np.asarray(self.control(self.x, x_ref, u_ref, self.k / self.reference.steps))
+        # Any failure, not only a known one: a crashed node leaves the robot on its last command.
+        try:
+            u = np.asarray(
+                self.control(x, x_ref, u_ref, self.k / self.reference.steps), dtype=np.float64
+            )
+        except Exception as e:
+            self.failed_commands += 1
+            self._record(zero, "controller error", x_ref, u_ref, error=f"{type(e).__name__}: {e}")
+            return zero
         latency = time.perf_counter() - start
+        # Before the clamp, which keeps NaN and would turn ±inf into a full-scale command.
+        if not np.isfinite(u).all():
+            self.failed_commands += 1
+            self._record(zero, "non-finite command", x_ref, u_ref, latency, f"u = {u.tolist()}")
+            return zero
         u = np.clip(u, self.u_min, self.u_max)
         self._record(u, "tracking", x_ref, u_ref, latency)
         self.k += 1
@@ -73,10 +105,20 @@ class TrackingCore:
         self._record(zero, "shutdown")
         return zero
 
-    def _record(self, u, status, x_ref=None, u_ref=None, latency=float("nan")) -> None:
-        row: dict[str, float] = {"time": self.clock(), "k": self.k, "status": status}
+    def _record(
+        self,
+        u: np.ndarray,
+        status: str,
+        x_ref: np.ndarray | None = None,
+        u_ref: np.ndarray | None = None,
+        latency: float = math.nan,
+        error: str = "",
+    ) -> None:
+        row: dict[str, float | str] = {"time": self.clock(), "k": self.k, "status": status}
         for name, values in (("x", self.x), ("x_ref", x_ref), ("u_ref", u_ref), ("u", u)):
             if values is not None:
                 row.update({f"{name}{i}": float(v) for i, v in enumerate(values)})
         row["latency_ms"] = 1e3 * latency
+        if error:
+            row["error"] = error
         self.log.append(row)

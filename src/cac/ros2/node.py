@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import sys
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -79,6 +80,28 @@ class TrackingNode:
         self.publish(self.core.shutdown())
 
 
+@dataclass(frozen=True)
+class NodeParameters:
+    """The node's ROS parameters, with their defaults (see the module's docstring)."""
+
+    model: str = ""
+    reference: str = ""
+    stamped: bool = False
+    odom_topic: str = "/odom"
+    pose_topic: str = ""
+    cmd_topic: str = "/cmd_vel"
+    odom_timeout: float = 0.5
+    log: str = ""
+
+
+def declare_parameters(node: Any) -> NodeParameters:
+    """Declare every :class:`NodeParameters` field on ``node`` (an rclpy node) and read it back."""
+    defaults = asdict(NodeParameters())
+    return NodeParameters(
+        **{name: node.declare_parameter(name, default).value for name, default in defaults.items()}
+    )
+
+
 def write_log(path: str, rows: list[dict[str, Any]]) -> None:
     keys = list(dict.fromkeys(k for row in rows for k in row))
     with open(path, "w", newline="") as f:
@@ -102,24 +125,13 @@ def main(argv: list[str] | None = None) -> int:
 
     rclpy.init(args=argv)
     node = rclpy.create_node("cac_tracking")
-    params = {
-        "model": "",
-        "reference": "",
-        "stamped": False,
-        "odom_topic": "/odom",
-        "pose_topic": "",
-        "cmd_topic": "/cmd_vel",
-        "odom_timeout": 0.5,
-        "log": "",
-    }
-    for name, default in params.items():
-        params[name] = node.declare_parameter(name, default).value
-    controller = load(params["model"], system="turtlebot")
-    reference = load_reference(params["reference"])
+    params = declare_parameters(node)
+    controller = load(params.model, system="turtlebot")
+    reference = load_reference(params.reference)
     meta = controller.metadata
     if reference.system != "turtlebot" or abs(reference.dt - meta["dt"]) > 1e-9:
         raise ValueError(
-            f"{params['reference']} is a {reference.system} reference with dt {reference.dt}; "
+            f"{params.reference} is a {reference.system} reference with dt {reference.dt}; "
             f"the controller needs turtlebot at dt {meta['dt']}"
         )
     core = TrackingCore(
@@ -127,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         reference,
         np.asarray(meta["u_bounds"][0]),
         np.asarray(meta["u_bounds"][1]),
-        float(params["odom_timeout"]),
+        float(params.odom_timeout),
         clock=lambda: node.get_clock().now().nanoseconds * 1e-9,
     )
     messages = SimpleNamespace(
@@ -140,10 +152,10 @@ def main(argv: list[str] | None = None) -> int:
         node,
         core,
         messages,
-        bool(params["stamped"]),
-        params["odom_topic"],
-        params["pose_topic"] or None,
-        params["cmd_topic"],
+        bool(params.stamped),
+        params.odom_topic,
+        params.pose_topic or None,
+        params.cmd_topic,
         float(meta["dt"]),
     )
     try:
@@ -152,8 +164,8 @@ def main(argv: list[str] | None = None) -> int:
         pass
     finally:
         bound.shutdown()
-        if params["log"]:
-            write_log(params["log"], core.log)
+        if params.log:
+            write_log(params.log, core.log)
         node.destroy_node()
         rclpy.try_shutdown()
     return 0

@@ -9,9 +9,35 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+_PROC_STATUS = Path("/proc/self/status")
+"""Where Linux (4.7 and later) shows the process's umask without changing it."""
 
-def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) -> Path:
-    """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it onto ``path``."""
+
+def current_umask() -> int:
+    """The process's file-mode creation mask (umask), e.g. 0o022.
+
+    Read from /proc/self/status where it is available. Elsewhere the only way is
+    ``os.umask``, which sets the mask to read it: it is set to 0o077 for that moment and put
+    back at once, so that a file another thread creates meanwhile is at worst private, never
+    more open than intended (0o000 would make it world-writable).
+    """
+    try:
+        for line in _PROC_STATUS.read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, IndexError, ValueError):
+        pass
+    mask = os.umask(0o077)
+    os.umask(mask)
+    return mask
+
+
+def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], object]) -> Path:
+    """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it onto ``path``.
+
+    The file gets the mode ``open()`` would give a new file, 0o666 less the umask, rather
+    than the 0o600 of the temporary file, so that colleagues can read results.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -19,6 +45,9 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) ->
     tmp = Path(tmp_name)
     try:
         write(tmp)
+        # After write, which may have put its own file there (a 0o600 one if it too saves
+        # through a temporary file).
+        os.chmod(tmp, 0o666 & ~current_umask())
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)

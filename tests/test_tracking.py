@@ -1,8 +1,11 @@
 import math
 
+import gymnasium as gym
+import numpy as np
 import pytest
 import torch
 
+import cac  # noqa: F401  (registers the gymnasium ids)
 from cac.certificates.rewards import MetricReward, metric_reward_from, tracking_reward
 from cac.sim.references import sample_references
 from cac.sim.tracking import MAX_SEED, TrackingEnv, check_seed
@@ -226,3 +229,29 @@ def test_rewards_closed_form():
     torch.testing.assert_close(metric_reward_from(e, M), torch.tensor([1 / (1 + 18 + 8), 1.0]))
     reward = MetricReward(lambda x: torch.eye(2).expand(x.shape[0], 2, 2))
     torch.testing.assert_close(reward(e, e), torch.tensor([1 / 26, 1.0]))
+
+
+def test_gym_env_refuses_a_step_after_the_episode_ended():
+    env = gym.make("cac/Car-v0")
+    zero = np.zeros(2, np.float32)
+    for seed in (0, 1):  # and again after a reset
+        obs, _ = env.reset(seed=seed)
+        for _ in range(1000):
+            obs, _, terminated, truncated, _ = env.step(zero)
+            if terminated or truncated:
+                break
+        assert (terminated or truncated) and obs["t"][0] <= 1
+        with pytest.raises(RuntimeError, match=r"^episode is over; call reset\(\)$"):
+            env.step(zero)
+    env.close()
+
+
+def test_batched_env_without_autoreset_steps_finished_episodes_for_evaluation():
+    env = _car_env([0.0, 0.0, 0.0, 1.5], steps=3, N=2)
+    env.reset_to(torch.zeros(2, dtype=torch.long), torch.zeros(2, 4))
+    for _ in range(3):
+        out = env.step(torch.zeros(2, 2))
+    assert bool(out.truncated.all())
+    out = env.step(torch.zeros(2, 2))  # past the end: the harness masks such steps
+    assert bool((out.obs.t > 1).all())
+    torch.testing.assert_close(out.obs.x_ref, env.bank.x[env.state.ref, -1])

@@ -58,7 +58,11 @@ def _as_system(system: str | ControlAffineSystem) -> ControlAffineSystem:
 
 
 class TrackingGymEnv(gym.Env):
-    """One tracking episode at a time; reward 1/(1 + ‖x − x*‖) unless another is given."""
+    """One tracking episode at a time; reward 1/(1 + ‖x − x*‖) unless another is given.
+
+    A step after the episode terminated or was truncated raises until :meth:`reset`: the
+    simulator would carry on past the reference's end, with t > 1 outside the observation space.
+    """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
 
@@ -67,6 +71,7 @@ class TrackingGymEnv(gym.Env):
         self.observation_space = observation_space(self.system)
         self.action_space = action_space(self.system)
         self._env = TrackingEnv(self.system, 1, reference_pool=reference_pool, autoreset=False)
+        self._episode_over = False
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -75,6 +80,7 @@ class TrackingGymEnv(gym.Env):
         if seed is None and self._env.state is None:
             seed = int(self.np_random.integers(0, MAX_SEED))
         obs = self._env.reset(seed)
+        self._episode_over = False
         return self._single(obs), {}
 
     @staticmethod
@@ -84,16 +90,14 @@ class TrackingGymEnv(gym.Env):
     def step(
         self, action: np.ndarray
     ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        if self._episode_over:
+            raise RuntimeError("episode is over; call reset()")
         delta_u = torch.as_tensor(np.asarray(action, dtype=np.float32)).reshape(1, -1)
         out = self._env.step(delta_u)
+        terminated, truncated = bool(out.terminated[0]), bool(out.truncated[0])
+        self._episode_over = terminated or truncated
         info = {"u": out.u[0].numpy(), "tracking_error": float(out.error[0].norm())}
-        return (
-            self._single(out.obs),
-            float(out.reward[0]),
-            bool(out.terminated[0]),
-            bool(out.truncated[0]),
-            info,
-        )
+        return self._single(out.obs), float(out.reward[0]), terminated, truncated, info
 
 
 class TrackingVectorEnv(VectorEnv):

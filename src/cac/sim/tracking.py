@@ -153,6 +153,11 @@ class TrackingEnv:
     or given) and starts at x₀ = x*₀ + xₑ₀, xₑ₀ ~ U(Xₑ), not clipped. With ``autoreset`` a
     finished environment starts a new episode in the same step; :meth:`reset_to` instead places
     chosen episodes for evaluation.
+
+    Without ``autoreset`` a finished environment keeps stepping (t > 1, the last x*, u*): a
+    batched evaluation steps its episodes together until the longest ends and masks the others
+    (:func:`cac.eval.harness.rollout`). The single-episode Gymnasium adapter,
+    :class:`cac.sim.gym_env.TrackingGymEnv`, refuses a step after the end instead.
     """
 
     def __init__(

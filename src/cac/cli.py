@@ -7,6 +7,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from cac.eval.banks import SPLITS
 
@@ -20,7 +21,7 @@ def _print_json(data: dict[str, object]) -> None:
 def cmd_systems(args: argparse.Namespace) -> int:
     from cac.systems import available_systems, make_system
 
-    rows = []
+    rows: list[dict[str, Any]] = []
     for name in available_systems():
         s = make_system(name)
         positions = [s.spec.state_names[i] for i in s.spec.position_idx]
@@ -267,7 +268,7 @@ def _names(text: str) -> list[str]:
     return names
 
 
-def _print_table_result(result: dict[str, object], as_json: bool) -> int:
+def _print_table_result(result: dict[str, Any], as_json: bool) -> int:
     """Print a result holding a Markdown ``table`` and the ``files`` written (or its JSON)."""
     if as_json:
         _print_json(result)

@@ -18,15 +18,15 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from typing import Any, ClassVar, Protocol
+from typing import Any, ClassVar
 
 import torch
-from torch import Tensor
 
 from cac.algos.config import TrainConfig
 from cac.algos.fit_dynamics import FitResult
 from cac.eval.controllers import Controller
 from cac.models.dynamics import LearnedSystem
+from cac.models.policy import FeedbackPolicy
 from cac.rl.storage import Rollout
 from cac.rundir import RunPaths
 from cac.sim.rewards import RewardFn, tracking_reward
@@ -34,18 +34,6 @@ from cac.systems.base import ControlAffineSystem
 
 Generators = dict[str, torch.Generator]
 """The run's saved random streams by name: ``actions`` (collection), ``ppo``, ``cmg``."""
-
-
-class FeedbackPolicy(Protocol):
-    """A stochastic feedback law δu ~ N(mean(x, x*, u*, t), std²) as the collector samples it."""
-
-    def mean(self, x: Tensor, x_ref: Tensor, u_ref: Tensor, t: Tensor) -> Tensor: ...
-
-    def std(self) -> Tensor: ...
-
-    def train(self, mode: bool = True) -> Any: ...
-
-    def eval(self) -> Any: ...
 
 
 class Algorithm(ABC):

@@ -16,6 +16,7 @@ from torch import Tensor, nn
 
 from cac.deploy.units import UNITS
 from cac.io import atomic_write, write_json
+from cac.models.policy import FeedbackPolicy
 
 METADATA_FORMAT = "cac-onnx-controller-1"
 INPUTS = ("x", "x_ref", "u_ref", "t")
@@ -24,7 +25,11 @@ INPUTS = ("x", "x_ref", "u_ref", "t")
 class AppliedControl(nn.Module):
     """u = clip_U(u* + δu(x, x*, u*, t)) around a policy's deterministic mean."""
 
-    def __init__(self, policy: nn.Module, u_min: Tensor, u_max: Tensor) -> None:
+    policy: FeedbackPolicy
+    u_min: Tensor
+    u_max: Tensor
+
+    def __init__(self, policy: FeedbackPolicy, u_min: Tensor, u_max: Tensor) -> None:
         super().__init__()
         self.policy = policy
         self.register_buffer("u_min", u_min.float())
@@ -78,6 +83,8 @@ def export_run(run_dir: str | Path, out: str | Path, fmt: str = "onnx") -> dict[
             verbose=False,
         )
 
+    if program is None:  # only the legacy exporter (dynamo=False) returns nothing
+        raise RuntimeError("the ONNX exporter returned no program")
     atomic_write(out, lambda path: program.save(str(path)))
     state_units, control_units = UNITS[system.name]
     spec = system.spec

@@ -69,7 +69,8 @@ def sim_to_real(
     out.mkdir(parents=True, exist_ok=True)
     system = make_system("turtlebot")
     bank = protocol_bank(pattern, seed)
-    rows, trajectories = [], {}
+    rows: list[dict[str, Any]] = []
+    trajectories: dict[str, Any] = {}
     for run in runs:
         config = load_run_config(run)
         if config.system != "turtlebot":

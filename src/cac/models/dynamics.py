@@ -23,6 +23,11 @@ class DynamicsModel(nn.Module):
     and U fitted to the data, so that both networks work on numbers of order one.
     """
 
+    x_center: Tensor
+    x_scale: Tensor
+    xdot_scale: Tensor
+    u_scale: Tensor
+
     def __init__(self, n: int, m: int, hidden: Sequence[int] = (256, 256)) -> None:
         super().__init__()
         self.n, self.m = n, m

@@ -12,7 +12,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, cast
+from typing import Any, Protocol, cast
 
 import torch
 from torch import Tensor, nn
@@ -130,11 +130,28 @@ class Critic(nn.Module):
         return self.net(self.encoder(*obs)).squeeze(-1)
 
 
-class PolicyController:
-    """A trained actor as an evaluation :class:`~cac.eval.controllers.Controller` (mean action)."""
+class FeedbackPolicy(Protocol):
+    """δu ~ N(mean(x, x*, u*, t), diag(std²)): what the collector samples and a controller runs.
 
-    def __init__(self, policy: GaussianPolicy) -> None:
-        self.policy = policy.eval()
+    :class:`GaussianPolicy` and the C3M controller are both one.
+    """
+
+    def mean(self, x: Tensor, x_ref: Tensor, u_ref: Tensor, t: Tensor) -> Tensor: ...
+
+    def std(self) -> Tensor: ...
+
+    def train(self, mode: bool = True) -> Any: ...
+
+    def eval(self) -> Any: ...
+
+
+class PolicyController:
+    """A trained feedback law as an evaluation :class:`~cac.eval.controllers.Controller` (its
+    mean action)."""
+
+    def __init__(self, policy: FeedbackPolicy) -> None:
+        self.policy = policy
+        policy.eval()
 
     def __call__(self, obs: Observation) -> Tensor:
         with torch.no_grad():

@@ -13,7 +13,7 @@ from typing import Any, NamedTuple, cast
 import torch
 from torch import Tensor, nn
 
-from cac.models.policy import Critic, GaussianPolicy
+from cac.models.policy import Critic, FeedbackPolicy, GaussianPolicy
 from cac.rl.gae import gae
 from cac.rl.storage import Rollout, RolloutBuffer
 from cac.sim.tracking import Observation, TrackingEnv
@@ -71,7 +71,7 @@ def _gaussian_entropy(log_std: Tensor) -> Tensor:
 
 def collect(
     env: TrackingEnv,
-    policy: GaussianPolicy,
+    policy: FeedbackPolicy,
     buffer: RolloutBuffer,
     generator: torch.Generator,
 ) -> Rollout:

@@ -170,8 +170,14 @@ class ControlAffineSystem:
         """The boxes broadcast to the batch, dtype and device of x: (N, n), cached."""
         key = (x.shape[0], x.dtype, x.device)
         if key not in self._bounds:
-            rows = (self.x_min, self.x_max, self.u_min, self.u_max)
-            rows += (self.position_lower, self.position_upper)
+            rows = (
+                self.x_min,
+                self.x_max,
+                self.u_min,
+                self.u_max,
+                self.position_lower,
+                self.position_upper,
+            )
             self._bounds[key] = Bounds(*(r.to(x).expand(x.shape[0], -1).contiguous() for r in rows))
         return self._bounds[key]
 

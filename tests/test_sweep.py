@@ -1,4 +1,9 @@
 import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -142,3 +147,70 @@ def test_report_numbers_equal_a_hand_computation(tmp_path):
 def test_report_without_runs_is_an_error(tmp_path, capsys):
     assert main(["report", str(tmp_path), "--out", str(tmp_path / "r")]) == 2
     assert "no finished runs" in capsys.readouterr().err
+
+
+def _sweep_argv(out, *extra):
+    argv = ["sweep", "--systems", "car", "--algos", "lqr", "--seeds", "1", "--preset", "smoke"]
+    return [*argv, "--out", str(out), "--workers", "1", "--json", *extra]
+
+
+def test_a_sweep_never_reports_a_run_of_another_config(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    assert main(_sweep_argv(out)) == 0
+    capsys.readouterr()
+    # The same sweep with another setting: the finished run is not "skipped" as if it fitted.
+    assert main(_sweep_argv(out, "--set", "lqr.q=2.0")) == 2
+    err = capsys.readouterr().err
+    assert "1 job(s) would report a run of another config" in err and "lqr.q: 1.0 → 2.0" in err
+    assert main(_sweep_argv(out, "--set", "lqr.q=2.0", "--force")) == 0
+    assert json.loads(capsys.readouterr().out)["done"] == 1
+    run = out / "runs" / "car" / "lqr" / "seed0"
+    assert json.loads((run / "config.json").read_text())["lqr"]["q"] == 2.0
+    moved = run.with_name("seed0.replaced-1")
+    assert json.loads((moved / "config.json").read_text())["lqr"]["q"] == 1.0
+    assert (moved / "summary.json").is_file()
+
+
+def test_a_bad_set_key_is_refused_before_any_job_starts(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    assert main(_sweep_argv(out, "--set", "ppo.bogus=1")) == 2
+    assert "unknown config field ppo.bogus" in capsys.readouterr().err
+    assert not (out / "runs").exists()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_workers_die_with_a_killed_sweep(tmp_path):
+    script = (
+        "from cac.experiments.sweep import Job, run_sweep\n"
+        f"jobs = [Job('car', 'ppo', s, 'smoke', r'{tmp_path}/run{{}}'.format(s),"
+        " {'total_steps': 10**8}) for s in range(2)]\n"
+        f"run_sweep(jobs, r'{tmp_path}', workers=2, progress=False)\n"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", script])
+    children: list[int] = []
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        children = _children(parent.pid)
+        if len(list(tmp_path.glob("run*/config.json"))) == 2:
+            break
+        time.sleep(0.5)
+    assert len(children) >= 2, "the sweep did not start its workers"
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline and any(_alive(pid) for pid in children):
+        time.sleep(0.2)
+    assert not [pid for pid in children if _alive(pid)]
+
+
+def _children(pid: int) -> list[int]:
+    path = Path(f"/proc/{pid}/task/{pid}/children")
+    return [int(c) for c in path.read_text().split()] if path.exists() else []
+
+
+def _alive(pid: int) -> bool:
+    status = Path(f"/proc/{pid}/status")
+    try:
+        return "State:\tZ" not in status.read_text()
+    except OSError:
+        return False

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -167,6 +168,8 @@ def cmd_certify(args: argparse.Namespace) -> int:
 
 
 def _parse_overrides(pairs: Sequence[str]) -> dict[str, object]:
+    from cac.algos.presets import check_overrides
+
     overrides: dict[str, object] = {}
     for pair in pairs:
         key, sep, raw = pair.partition("=")
@@ -176,6 +179,7 @@ def _parse_overrides(pairs: Sequence[str]) -> dict[str, object]:
             overrides[key] = json.loads(raw)
         except json.JSONDecodeError:
             overrides[key] = raw
+    check_overrides(overrides)
     return overrides
 
 
@@ -187,7 +191,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         args.algo, args.system, args.preset, args.seed, **_parse_overrides(args.set)
     )
     summary = train(
-        config, args.out, resume=args.resume, progress=not args.json, log=_log(args.json)
+        config,
+        args.out,
+        resume=args.resume,
+        progress=not args.json,
+        log=_log(args.json),
+        force=args.force,
     )
     summary["out"] = str(args.out)
     if args.json:
@@ -245,7 +254,13 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         _parse_overrides(args.set),
     )
     results = run_sweep(
-        jobs, args.out, args.backend, args.workers, args.address, progress=not args.json
+        jobs,
+        args.out,
+        args.backend,
+        args.workers,
+        args.address,
+        progress=not args.json,
+        force=args.force,
     )
     failed = [r for r in results if r["status"] == "failed"]
     counts = {status: sum(r["status"] == status for r in results) for status in _STATUSES}
@@ -351,6 +366,16 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text}")
+    return value
+
+
 def _seed(text: str) -> int:
     from cac.sim.tracking import check_seed
 
@@ -401,7 +426,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dynamics", required=True, help="directory written by fit-dynamics")
     p.add_argument("--metric", required=True, help="metric checkpoint (metric.pt)")
     p.add_argument("--policy", help="policy checkpoint; without it δu = 0")
-    p.add_argument("--lam", type=float, default=0.5, help="contraction rate λ")
+    p.add_argument("--lam", type=_positive_float, default=0.5, help="contraction rate λ > 0")
     p.add_argument("--samples", type=_positive_int, default=2048, help="states per set")
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--out", help="also write the report as JSON to this file")
@@ -418,6 +443,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="write into an --out directory that holds other files (never one holding a run)",
+    )
     p.add_argument(
         "--set",
         action="append",
@@ -455,6 +485,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=_positive_int, default=2, help="parallel jobs")
     p.add_argument("--address", help="Ray cluster address (ray backend; default: a local Ray)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="move aside runs whose config differs from the job's (DIR.replaced-K) and retrain",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_sweep)
 

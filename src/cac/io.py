@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
+import shutil
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -39,8 +41,11 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], object]) 
     than the 0o600 of the temporary file, so that colleagues can read results.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as e:
+        raise OSError(e.errno, f"could not write {path}: {e.strerror or e}") from None
     os.close(fd)
     tmp = Path(tmp_name)
     try:
@@ -49,10 +54,30 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], object]) 
         # through a temporary file).
         os.chmod(tmp, 0o666 & ~current_umask())
         os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise OSError(e.errno, f"could not write {path}: {e.strerror or e}") from None
+    except RuntimeError as e:
+        full = _short_write(e, path.parent)
+        tmp.unlink(missing_ok=True)
+        if full:
+            raise OSError(errno.ENOSPC, f"could not write {path}: no space left on device") from e
+        raise
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     return path
+
+
+def _short_write(error: RuntimeError, directory: Path) -> bool:
+    """Whether a writer's RuntimeError is a full disk: PyTorch's zip writer reports a short
+    write as "unexpected pos …" rather than as an OSError."""
+    if "unexpected pos" in str(error):
+        return True
+    try:
+        return shutil.disk_usage(directory).free < 1 << 20
+    except OSError:
+        return False
 
 
 def write_text(path: str | os.PathLike[str], text: str) -> Path:

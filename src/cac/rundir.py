@@ -17,8 +17,11 @@ The training loop (:mod:`cac.algos`) writes it; :mod:`cac.runs` reads it.
 
 from __future__ import annotations
 
+import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import IO, Any
 
 
 @dataclass(frozen=True)
@@ -70,3 +73,63 @@ class RunPaths:
     def evaluation(self, bank: str) -> Path:
         """Where the tables and plot of an evaluation on ``bank`` go (``test/`` at the end)."""
         return self.root / bank
+
+
+def read_json(path: Path) -> Any:
+    """A JSON file of a run directory; an error naming the file if it is not valid JSON."""
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path} is not valid JSON ({e})") from None
+
+
+OWN_FILES = (".lock",)
+"""Bookkeeping files of the writer, not results."""
+
+
+def is_own_file(name: str) -> bool:
+    """The lock, or a temporary file of an atomic write (``.NAME.XXXX.tmp``)."""
+    return name in OWN_FILES or (name.startswith(".") and name.endswith(".tmp"))
+
+
+class RunLock:
+    """One writer per run directory: an exclusive ``flock`` on ``ROOT/.lock``.
+
+    The operating system releases it when the holder exits, however it exits, so a killed run
+    never leaves a stale lock behind.
+    """
+
+    def __init__(self, root: str | Path) -> None:
+        self.path = Path(root) / ".lock"
+        self._file: IO[str] | None = None
+
+    def acquire(self) -> RunLock:
+        import fcntl
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        handle = open(self.path, "a+")  # held until release()
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            holder = handle.read().strip() or "unknown"
+            handle.close()
+            raise RuntimeError(
+                f"{self.path.parent} is being written by another process (pid {holder}); "
+                "one writer per run directory"
+            ) from None
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"{os.getpid()}\n")
+        handle.flush()
+        self._file = handle
+        return self
+
+    def release(self) -> None:
+        if self._file is not None:
+            self._file.close()  # closing the descriptor drops the flock
+            self._file = None
+
+    @property
+    def held(self) -> bool:
+        return self._file is not None

@@ -7,7 +7,6 @@ named in :mod:`cac.rundir`.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,15 +18,8 @@ from cac.eval.banks import make_bank
 from cac.eval.controllers import Controller
 from cac.eval.perturb import Perturbation
 from cac.eval.scoring import score
-from cac.rundir import RunPaths
+from cac.rundir import RunPaths, read_json
 from cac.systems import make_system
-
-
-def _read_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path} is not valid JSON ({e})") from None
 
 
 def load_run_config(run_dir: str | Path) -> TrainConfig:
@@ -36,7 +28,7 @@ def load_run_config(run_dir: str | Path) -> TrainConfig:
     if not run.config.is_file():
         raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
     try:
-        return from_dict(TrainConfig, _read_json(run.config))
+        return from_dict(TrainConfig, read_json(run.config))
     except ValueError as e:
         raise ValueError(f"{run.config}: {e}") from None
 
@@ -126,5 +118,5 @@ def find_runs(root: str | Path) -> tuple[list[RunRecord], list[Path]]:
         if not run.summary.is_file():
             unfinished.append(path)
             continue
-        runs.append(RunRecord(path, load_run_config(path), _read_json(run.summary)))
+        runs.append(RunRecord(path, load_run_config(path), read_json(run.summary)))
     return runs, unfinished

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, ClassVar
 
 import torch
@@ -34,6 +35,15 @@ from cac.systems.base import ControlAffineSystem
 
 Generators = dict[str, torch.Generator]
 """The run's saved random streams by name: ``actions`` (collection), ``ppo``, ``cmg``."""
+
+
+def check_trained_for(path: Path, system: str, config: TrainConfig) -> None:
+    """Refuse a saved network or model of another system than the run's config names."""
+    if system != config.system:
+        raise ValueError(
+            f"{path} was trained for {system!r}, but the run's config.json names "
+            f"{config.system!r}: the config was edited, or the file comes from another run"
+        )
 
 
 class Algorithm(ABC):
@@ -85,6 +95,14 @@ class RolloutAlgorithm(Algorithm):
     def prepare(self, rollout: Rollout, iteration: int) -> tuple[Rollout, dict[str, float]]:
         """Work on a fresh rollout before the update (CAC: the CMG phase and its relabelling)."""
         return rollout, {}
+
+    def divergence_hint(self) -> str:
+        """What to lower when the policy's outputs stop being finite."""
+        c = self.config.ppo
+        return (
+            f"lower ppo.lr_actor (now {c.lr_actor:g}) and ppo.lr_critic (now {c.lr_critic:g}), "
+            f"or ppo.max_grad_norm (now {c.max_grad_norm:g})"
+        )
 
     @abstractmethod
     def update(self, rollout: Rollout) -> dict[str, float]:

@@ -11,7 +11,7 @@ from typing import Any
 
 import torch
 
-from cac.algos.base import Generators, RolloutAlgorithm
+from cac.algos.base import Generators, RolloutAlgorithm, check_trained_for
 from cac.algos.config import TrainConfig
 from cac.certificates.ccm import closed_loop
 from cac.certificates.losses import ccm_loss
@@ -40,6 +40,9 @@ class C3MAlgorithm(RolloutAlgorithm):
         self.cmg = MetricGenerator.for_system(system, stochastic=False)
         parameters = [*self.policy.parameters(), *self.cmg.parameters()]
         self.optimiser = torch.optim.Adam(parameters, lr=c.lr)
+
+    def divergence_hint(self) -> str:
+        return f"lower c3m.lr (now {self.config.c3m.lr:g})"
 
     def update(self, rollout: Rollout) -> dict[str, float]:
         """Gradient steps on Eq. (9) (no entropy) for the controller and metric jointly."""
@@ -89,7 +92,9 @@ class C3MAlgorithm(RolloutAlgorithm):
 
     @classmethod
     def load_policy(cls, run: RunPaths, config: TrainConfig) -> C3MController:
-        return load_c3m(run.policy)
+        controller = load_c3m(run.policy)
+        check_trained_for(run.policy, controller.config.system, config)
+        return controller
 
     @classmethod
     def load_controller(cls, run: RunPaths, config: TrainConfig) -> Controller:

@@ -195,6 +195,9 @@ def _coerce(hint: Any, raw: Any, name: str) -> Any:
             raise ValueError(f"config field {name} must be true or false, got {raw!r}")
         return raw
     if hint is int:
+        # 1e6 and 2.0 are integers written as floats (JSON and --set parse them so).
+        if isinstance(raw, float) and raw.is_integer():
+            return int(raw)
         if isinstance(raw, bool) or not isinstance(raw, int):
             raise ValueError(f"config field {name} must be an integer, got {raw!r}")
         return raw
@@ -205,6 +208,18 @@ def _coerce(hint: Any, raw: Any, name: str) -> Any:
     if hint is str and not isinstance(raw, str):
         raise ValueError(f"config field {name} must be a string, got {raw!r}")
     return raw
+
+
+def config_diff(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
+    """Dotted paths of the fields where two config dicts differ, with both values."""
+    changes = []
+    for key in sorted(set(old) | set(new)):
+        a, b = old.get(key), new.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            changes += config_diff(a, b, f"{prefix}{key}.")
+        elif a != b:
+            changes.append(f"{prefix}{key}: {a!r} → {b!r}")
+    return changes
 
 
 def replace(config: Any, overrides: dict[str, Any]) -> Any:

@@ -9,7 +9,6 @@ draw comes from a saved generator, reaches the same result.
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -22,7 +21,7 @@ import torch
 from tqdm.auto import tqdm
 
 from cac.algos.base import Algorithm, FittedAlgorithm, RolloutAlgorithm
-from cac.algos.config import TrainConfig, to_dict
+from cac.algos.config import TrainConfig, config_diff, to_dict
 from cac.algos.fit_dynamics import (
     FitResult,
     StepOnlySimulator,
@@ -40,9 +39,9 @@ from cac.models.dynamics import LearnedSystem
 from cac.models.policy import PolicyController
 from cac.rl.ppo import collect
 from cac.rl.storage import RolloutBuffer
-from cac.rundir import RunPaths
+from cac.rundir import RunLock, RunPaths, is_own_file, read_json
 from cac.runtime import num_threads
-from cac.sim.tracking import TrackingEnv
+from cac.sim.tracking import NonFiniteAction, TrackingEnv
 from cac.systems import make_system
 
 CHECKPOINT_KIND = "cac-run-checkpoint"
@@ -59,16 +58,50 @@ def streams(seed: int) -> dict[str, int]:
     return {name: int(s) for name, s in zip(names, states, strict=True)}
 
 
-def prepare_run_dir(run: RunPaths, config: TrainConfig, resume: bool) -> None:
-    """Create the run directory and write its config; an existing run is resumed only with the
-    same config."""
-    run.root.mkdir(parents=True, exist_ok=True)
-    if run.config.is_file():
-        if not resume:
-            raise ValueError(f"{run.root} already holds a run; pass --resume or use another --out")
-        if json.loads(run.config.read_text()) != to_dict(config):
-            raise ValueError(f"{run.root} holds a run with a different config; cannot resume it")
-    write_json(run.config, to_dict(config))
+def prepare_run_dir(
+    run: RunPaths, config: TrainConfig, resume: bool, force: bool = False
+) -> RunLock:
+    """Lock the run directory (one writer) and write its config; returns the held lock.
+
+    - A directory that holds files but no run is refused (its files are named) unless
+      ``force``: nothing of the user's is overwritten without asking.
+    - A run that never started (a config, but no checkpoint and no summary: it failed before
+      its first checkpoint) is started afresh.
+    - Any other run is continued only with ``resume`` and the same config; a different config
+      is an error that names the differing fields.
+
+    Temporary files a killed writer left behind are removed once the lock is held.
+    """
+    if run.root.is_dir() and not run.config.is_file() and not force:
+        foreign = sorted(p.name for p in run.root.iterdir() if not is_own_file(p.name))
+        if foreign:
+            shown = ", ".join(foreign[:5]) + (", …" if len(foreign) > 5 else "")
+            raise ValueError(
+                f"{run.root} is not empty and holds no run ({shown}); "
+                "choose another --out, or pass --force to write into it"
+            )
+    lock = RunLock(run.root).acquire()
+    try:
+        for stray in run.root.glob(".*.tmp"):
+            stray.unlink(missing_ok=True)
+        wanted = to_dict(config)
+        started = run.checkpoint.is_file() or run.summary.is_file()
+        if run.config.is_file() and started:
+            if not resume:
+                raise ValueError(
+                    f"{run.root} already holds a run; pass --resume or use another --out"
+                )
+            changes = config_diff(read_json(run.config), wanted)
+            if changes:
+                raise ValueError(
+                    f"{run.root} holds a run with a different config; cannot resume it "
+                    f"({'; '.join(changes[:5])}{'; …' if len(changes) > 5 else ''})"
+                )
+        write_json(run.config, wanted)
+    except BaseException:
+        lock.release()
+        raise
+    return lock
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
@@ -104,6 +137,17 @@ def fit_model(config: TrainConfig, progress: bool) -> tuple[FitResult, LearnedSy
     return result, learned, sim.steps_taken, time.perf_counter() - start
 
 
+def check_budget(config: TrainConfig, fits_dynamics: bool) -> None:
+    """Refuse, before anything is written, a budget that cannot hold one update."""
+    dyn = config.cac.dynamics
+    data = dyn.train_transitions + dyn.heldout_transitions if fits_dynamics else 0
+    if config.total_steps < data + config.steps_per_update:
+        raise ValueError(
+            f"total_steps {config.total_steps} leaves no PPO update: the dynamics data takes at "
+            f"least {data} steps and one update {config.steps_per_update}"
+        )
+
+
 @dataclass
 class RunState:
     """The mutable progress of a run, saved in every checkpoint."""
@@ -127,12 +171,13 @@ class Trainer:
         resume: bool = False,
         progress: bool = True,
         log: Log = print,
+        force: bool = False,
     ) -> None:
         cls = algorithm_class(config.algo)
         if not issubclass(cls, RolloutAlgorithm):
             raise ValueError(f"{config.algo} is not trained on rollouts; use cac.algos.train")
+        check_budget(config, cls.fits_dynamics)
         self.config, self.run, self.progress, self.log = config, RunPaths.of(out), progress, log
-        prepare_run_dir(self.run, config, resume)
         seeds = streams(config.seed)
         self.system = make_system(config.system)
         self.state = RunState()
@@ -145,6 +190,16 @@ class Trainer:
         self.env = TrackingEnv(self.system, c.num_envs, reward_fn=self.algorithm.reward())
         self.buffer = RolloutBuffer(c.rollout_steps, c.num_envs, self.system.n, self.system.m)
         self.validation = make_bank(self.system, "validation")
+        # Everything above validates the config; nothing is written before it succeeds.
+        self._lock = prepare_run_dir(self.run, config, resume, force)
+        try:
+            self._start(cls, resume, seeds)
+        except BaseException:
+            self._lock.release()
+            raise
+        self._tensorboard = self._open_tensorboard()
+
+    def _start(self, cls: type[RolloutAlgorithm], resume: bool, seeds: dict[str, int]) -> None:
         if resume and self.run.checkpoint.is_file():
             self._load_checkpoint(self.run.checkpoint)
             self.log(
@@ -155,7 +210,13 @@ class Trainer:
             if cls.fits_dynamics:
                 self._pretrain_dynamics()
             self.env.reset(seeds["env"])
-        self._tensorboard = self._open_tensorboard()
+
+    def close(self) -> None:
+        """Release the run directory (the lock); :meth:`train` does it when it returns."""
+        if self._tensorboard is not None:
+            self._tensorboard.close()
+            self._tensorboard = None
+        self._lock.release()
 
     @property
     def out(self) -> Path:
@@ -181,6 +242,14 @@ class Trainer:
 
     def train(self, max_updates: int | None = None) -> dict[str, Any]:
         """Train to the budget (or ``max_updates`` more updates, to simulate an interruption)."""
+        if not self._lock.held:
+            raise RuntimeError(f"this trainer has released {self.out}; build a new one to resume")
+        try:
+            return self._train(max_updates)
+        finally:
+            self.close()
+
+    def _train(self, max_updates: int | None) -> dict[str, Any]:
         c, s = self.config, self.state
         per_update = c.steps_per_update
         bar = tqdm(
@@ -192,37 +261,16 @@ class Trainer:
             disable=not self.progress,
         )
         done_now = 0
-        with num_threads(c.threads):
-            while s.env_steps + per_update <= c.total_steps:
-                if max_updates is not None and done_now >= max_updates:
-                    bar.close()
-                    return {"interrupted": True, "iteration": s.iteration}
-                start = time.perf_counter()
-                row = self._update()
-                s.wall_seconds += time.perf_counter() - start
-                row["wall_seconds"] = s.wall_seconds
-                last = s.env_steps + per_update > c.total_steps
-                if s.iteration % c.eval_every == 0 or last:
-                    row["validation_mauc"] = self._validate()
-                    if row["validation_mauc"] < s.best_mauc:
-                        s.best_mauc, s.best_iteration = row["validation_mauc"], s.iteration
-                        extra = {"iteration": s.iteration, "validation_mauc": s.best_mauc}
-                        self.algorithm.save_best(self.run, extra)
-                s.rows.append(row)
-                self._write_metrics()
-                if s.iteration % c.checkpoint_every == 0 or last:
-                    self._save_checkpoint()
-                done_now += 1
-                bar.update(per_update)
-                post = {"steps/s": f"{s.env_steps / max(s.wall_seconds, 1e-9):.3g}"}
-                validated = [r["validation_mauc"] for r in s.rows if "validation_mauc" in r]
-                if validated:
-                    post["val MAUC"] = f"{validated[-1]:.3f}"
-                    post["best"] = f"{s.best_mauc:.3f}"
-                bar.set_postfix(post)
-        bar.close()
-        if self._tensorboard is not None:
-            self._tensorboard.close()
+        try:
+            with num_threads(c.threads):
+                while s.env_steps + per_update <= c.total_steps:
+                    if max_updates is not None and done_now >= max_updates:
+                        return {"interrupted": True, "iteration": s.iteration}
+                    self._step(bar)
+                    done_now += 1
+        finally:
+            # Closed before any error is printed, so that the message is not drawn over it.
+            bar.close()
         if s.iteration == 0 or s.best_iteration < 0:
             raise ValueError(
                 f"total_steps {c.total_steps} leaves no PPO update "
@@ -230,10 +278,43 @@ class Trainer:
             )
         return self.finish()
 
+    def _step(self, bar: Any) -> None:
+        """One update, its validation, metrics row and checkpoint."""
+        c, s = self.config, self.state
+        per_update = c.steps_per_update
+        start = time.perf_counter()
+        row = self._update()
+        s.wall_seconds += time.perf_counter() - start
+        row["wall_seconds"] = s.wall_seconds
+        last = s.env_steps + per_update > c.total_steps
+        if s.iteration % c.eval_every == 0 or last:
+            row["validation_mauc"] = self._validate()
+            if row["validation_mauc"] < s.best_mauc:
+                s.best_mauc, s.best_iteration = row["validation_mauc"], s.iteration
+                extra = {"iteration": s.iteration, "validation_mauc": s.best_mauc}
+                self.algorithm.save_best(self.run, extra)
+        s.rows.append(row)
+        self._write_metrics()
+        if s.iteration % c.checkpoint_every == 0 or last:
+            self._save_checkpoint()
+        bar.update(per_update)
+        post = {"steps/s": f"{s.env_steps / max(s.wall_seconds, 1e-9):.3g}"}
+        validated = [r["validation_mauc"] for r in s.rows if "validation_mauc" in r]
+        if validated:
+            post["val MAUC"] = f"{validated[-1]:.3f}"
+            post["best"] = f"{s.best_mauc:.3f}"
+        bar.set_postfix(post)
+
     def _update(self) -> dict[str, float]:
         s = self.state
         policy = self.algorithm.policy
-        rollout = collect(self.env, policy, self.buffer, self.generators["actions"])
+        try:
+            rollout = collect(self.env, policy, self.buffer, self.generators["actions"])
+        except NonFiniteAction:
+            raise RuntimeError(
+                f"training diverged: after {s.iteration} updates the policy's actions are no "
+                f"longer finite; {self.algorithm.divergence_hint()}"
+            ) from None
         s.env_steps += rollout.steps
         row: dict[str, float] = {"iteration": s.iteration + 1, "env_steps": s.env_steps}
         rollout, prepared = self.algorithm.prepare(rollout, s.iteration)
@@ -329,6 +410,7 @@ def fit_run(
     resume: bool = False,
     progress: bool = True,
     log: Log = print,
+    force: bool = False,
 ) -> dict[str, Any]:
     """A run of a :class:`~cac.algos.base.FittedAlgorithm` (LQR, SD-LQR).
 
@@ -340,22 +422,25 @@ def fit_run(
     if not issubclass(cls, FittedAlgorithm):
         raise ValueError(f"{config.algo} is trained on rollouts; use cac.algos.train")
     run = RunPaths.of(out)
-    prepare_run_dir(run, config, resume)
-    start = time.perf_counter()
     system = make_system(config.system)
     algorithm = cls(config, system, {})
-    fit, steps = None, 0
-    with num_threads(config.threads):
-        if cls.fits_dynamics:
-            fit, learned, steps, _ = fit_model(config, progress)
-            save_dynamics(run.dynamics, config.cac.dynamics, fit)
-            log(f"dynamics: held-out MSE {fit.metrics['heldout_mse']:.3g}")
-            algorithm.attach_model(learned)
-        algorithm.fit(run, fit, log)
-    wall = time.perf_counter() - start
-    summary = final_evaluation(run, config, cls)
-    summary.update(env_steps=steps, wall_seconds=wall, env_steps_per_s=None)
-    write_json(run.summary, summary)
+    lock = prepare_run_dir(run, config, resume, force)
+    try:
+        start = time.perf_counter()
+        fit, steps = None, 0
+        with num_threads(config.threads):
+            if cls.fits_dynamics:
+                fit, learned, steps, _ = fit_model(config, progress)
+                save_dynamics(run.dynamics, config.cac.dynamics, fit)
+                log(f"dynamics: held-out MSE {fit.metrics['heldout_mse']:.3g}")
+                algorithm.attach_model(learned)
+            algorithm.fit(run, fit, log)
+        wall = time.perf_counter() - start
+        summary = final_evaluation(run, config, cls)
+        summary.update(env_steps=steps, wall_seconds=wall, env_steps_per_s=None)
+        write_json(run.summary, summary)
+    finally:
+        lock.release()
     return summary
 
 
@@ -365,8 +450,13 @@ def train(
     resume: bool = False,
     progress: bool = True,
     log: Log = print,
+    force: bool = False,
 ) -> dict[str, Any]:
-    """Run ``config`` (any registered algorithm) in ``out``; returns the final summary."""
+    """Run ``config`` (any registered algorithm) in ``out``; returns the final summary.
+
+    ``force`` writes into a directory that holds files but no run (see :func:`prepare_run_dir`).
+    """
     if issubclass(algorithm_class(config.algo), RolloutAlgorithm):
-        return Trainer(config, out, resume=resume, progress=progress, log=log).train()
-    return fit_run(config, out, resume=resume, progress=progress, log=log)
+        trainer = Trainer(config, out, resume=resume, progress=progress, log=log, force=force)
+        return trainer.train()
+    return fit_run(config, out, resume=resume, progress=progress, log=log, force=force)

@@ -4,13 +4,21 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from cac.algos.base import FittedAlgorithm
+from cac.algos.base import FittedAlgorithm, check_trained_for
 from cac.algos.config import TrainConfig
 from cac.algos.fit_dynamics import FitResult, load_dynamics
 from cac.control.lqr import LQRController
 from cac.control.sdlqr import SDLQRController, fit_sdc, load_sdc, save_sdc
 from cac.eval.controllers import Controller
+from cac.models.dynamics import LearnedSystem
 from cac.rundir import RunPaths
+
+
+def load_run_model(run: RunPaths, config: TrainConfig) -> LearnedSystem:
+    """The run's learned model, checked against the system its config names."""
+    model = load_dynamics(run.dynamics)
+    check_trained_for(run.dynamics, model.name, config)
+    return model
 
 
 class LQRAlgorithm(FittedAlgorithm):
@@ -23,7 +31,7 @@ class LQRAlgorithm(FittedAlgorithm):
 
     @classmethod
     def load_controller(cls, run: RunPaths, config: TrainConfig) -> Controller:
-        return LQRController(load_dynamics(run.dynamics), config.lqr)
+        return LQRController(load_run_model(run, config), config.lqr)
 
 
 class SDLQRAlgorithm(FittedAlgorithm):
@@ -43,4 +51,4 @@ class SDLQRAlgorithm(FittedAlgorithm):
 
     @classmethod
     def load_controller(cls, run: RunPaths, config: TrainConfig) -> Controller:
-        return SDLQRController(load_dynamics(run.dynamics), load_sdc(run.sdc), config.sd_lqr)
+        return SDLQRController(load_run_model(run, config), load_sdc(run.sdc), config.sd_lqr)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from cac.algos.base import Generators, RolloutAlgorithm
+from cac.algos.base import Generators, RolloutAlgorithm, check_trained_for
 from cac.algos.config import TrainConfig
 from cac.eval.controllers import Controller
 from cac.models.policy import (
@@ -48,7 +48,9 @@ class PPOAlgorithm(RolloutAlgorithm):
 
     @classmethod
     def load_policy(cls, run: RunPaths, config: TrainConfig) -> GaussianPolicy:
-        return load_policy(run.policy)
+        policy = load_policy(run.policy)
+        check_trained_for(run.policy, policy.config.system, config)
+        return policy
 
     @classmethod
     def load_controller(cls, run: RunPaths, config: TrainConfig) -> Controller:

@@ -17,6 +17,7 @@ from typing import Any
 
 from cac.algos.config import TrainConfig, replace
 from cac.algos.registry import algorithm_class
+from cac.sim.tracking import check_seed
 from cac.systems import available_systems
 
 PRESETS = ("smoke", "quick", "paper")
@@ -73,17 +74,29 @@ def _overrides(name: str, system: str) -> dict[str, Any]:
     }
 
 
+NAMED = ("system", "algo", "preset", "seed")
+"""Fields chosen by their own argument, never by a dotted override."""
+
+
 def preset_config(
-    algo: str, system: str, name: str, seed: int = 0, **overrides: Any
+    algo: str, system: str, name: str, /, seed: int = 0, **overrides: Any
 ) -> TrainConfig:
     """The ``name`` preset of ``algo`` on ``system`` with ``seed``, plus dotted ``overrides``."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose one of: {', '.join(PRESETS)}")
     algorithm_class(algo)
+    check_overrides(overrides)
     if system not in available_systems():
         raise ValueError(
             f"unknown system {system!r}; choose one of: {', '.join(available_systems())}"
         )
-    base = TrainConfig(system=system, algo=algo, preset=name, seed=seed)
+    base = TrainConfig(system=system, algo=algo, preset=name, seed=check_seed(seed))
     values = {**_overrides(name, system), **overrides}
     return replace(base, values)
+
+
+def check_overrides(overrides: dict[str, Any]) -> None:
+    """Refuse a dotted override of a field that has its own argument (``--set seed=3``)."""
+    named = [key for key in NAMED if key in overrides]
+    if named:
+        raise ValueError(f"{named[0]} is chosen with --{named[0]}, not with --set {named[0]}=…")

@@ -44,6 +44,20 @@ def metadata_path(model_path: str | Path) -> Path:
     return Path(str(model_path) + ".json")
 
 
+def require_exporter() -> None:
+    """The ONNX exporter's packages, or an error that says which extra installs them."""
+    import importlib
+
+    for name in ("onnx", "onnxscript"):
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            raise RuntimeError(
+                f"cac export needs {name}, which the deploy extra installs: "
+                'pip install "contraction-actor-critic[deploy]"'
+            ) from None
+
+
 def export_run(run_dir: str | Path, out: str | Path, fmt: str = "onnx") -> dict[str, Any]:
     """Write ``out`` (the ONNX graph) and ``out.json`` (metadata) for the run's policy."""
     import cac
@@ -52,6 +66,7 @@ def export_run(run_dir: str | Path, out: str | Path, fmt: str = "onnx") -> dict[
 
     if fmt != "onnx":
         raise ValueError(f"unknown export format {fmt!r}; the only one is onnx")
+    require_exporter()
     run_dir, out = Path(run_dir), Path(out)
     config = load_run_config(run_dir)
     try:

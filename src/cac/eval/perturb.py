@@ -67,11 +67,18 @@ def parse_perturbation(text: str) -> Perturbation:
         key, sep, raw = item.partition("=")
         if not sep:
             raise ValueError(f"perturbation entries are key=value, got {item!r}")
+        if key in ("delay", "seed"):
+            try:
+                whole = float(raw)
+            except ValueError:
+                whole = math.nan
+            if not whole.is_integer():
+                raise ValueError(f"perturbation {key} must be an integer, got {raw!r}")
+            values[key] = int(whole)
+            continue
         try:
             if key == "kind":
                 values[key] = raw
-            elif key in ("delay", "seed"):
-                values[key] = int(raw)
             elif key in ("disturbance", "noise"):
                 values[key] = float(raw)
             else:

@@ -9,6 +9,7 @@ others. ``OUT/sweep.json`` lists every job with its status.
 from __future__ import annotations
 
 import os
+import sys
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
@@ -20,6 +21,7 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
+from cac.algos.config import TrainConfig
 from cac.algos.methods import METHODS
 from cac.io import write_json
 
@@ -34,6 +36,14 @@ class Job:
     preset: str
     out: str
     overrides: dict[str, Any] = field(default_factory=dict)
+
+    def config(self) -> TrainConfig:
+        """The resolved config this job trains (validated: a bad key or value is an error)."""
+        from cac.algos.presets import preset_config
+
+        algo, method_overrides = METHODS[self.method]
+        overrides = {**method_overrides, **self.overrides}
+        return preset_config(algo, self.system, self.preset, self.seed, **overrides)
 
 
 def plan(
@@ -59,7 +69,7 @@ def plan(
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose from: {', '.join(PRESETS)}")
     root = Path(out) / "runs"
-    return [
+    jobs = [
         Job(
             system,
             method,
@@ -72,6 +82,45 @@ def plan(
         for method in methods
         for seed in seeds
     ]
+    for job in jobs:
+        job.config()  # every config is valid before any job starts
+    return jobs
+
+
+def check_existing(jobs: Sequence[Job], force: bool = False) -> list[str]:
+    """Make sure no job reports a result of another config than the one it asks for.
+
+    A job whose directory holds a run (finished or not) of a different config is an error
+    naming the differing fields; with ``force`` that directory is moved aside, to
+    ``DIR.replaced-K``, and the job trains afresh. Returns the directories moved aside.
+    """
+    from cac.algos.config import config_diff, to_dict
+    from cac.rundir import RunPaths, read_json
+
+    stale = []
+    for job in jobs:
+        run = RunPaths.of(job.out)
+        if not run.config.is_file():
+            continue
+        changes = config_diff(read_json(run.config), to_dict(job.config()))
+        if changes:
+            stale.append((job, changes))
+    if stale and not force:
+        job, changes = stale[0]
+        raise ValueError(
+            f"{len(stale)} job(s) would report a run of another config, e.g. {job.out} "
+            f"({'; '.join(changes[:4])}{'; …' if len(changes) > 4 else ''}); use another --out, "
+            "or pass --force to move those runs aside and train them again"
+        )
+    moved = []
+    for job, _ in stale:
+        k = 1
+        while Path(f"{job.out}.replaced-{k}").exists():
+            k += 1
+        target = f"{job.out}.replaced-{k}"
+        os.replace(job.out, target)
+        moved.append(target)
+    return moved
 
 
 def run_job(job: Job) -> dict[str, Any]:
@@ -89,12 +138,8 @@ def run_job(job: Job) -> dict[str, Any]:
     start = time.perf_counter()
     try:
         from cac.algos.loop import train
-        from cac.algos.presets import preset_config
 
-        algo, method_overrides = METHODS[job.method]
-        config = preset_config(
-            algo, job.system, job.preset, job.seed, **{**method_overrides, **job.overrides}
-        )
+        config = job.config()
         resume = (out / "config.json").is_file()
         summary = train(config, out, resume=resume, progress=False, log=lambda m: None)
         record.update(status="resumed" if resume else "done", summary=summary)
@@ -108,13 +153,46 @@ def run_job(job: Job) -> dict[str, Any]:
     return record
 
 
+def die_with_parent(parent: int, poll_seconds: float = 1.0) -> None:
+    """Make this worker exit when the sweep process ``parent`` is gone, however it ended.
+
+    A SIGKILLed parent runs no clean-up, and its pool workers would go on training queued jobs
+    into directories that a rerun of the sweep then writes too. Linux delivers SIGKILL to the
+    worker at the parent's death (``PR_SET_PDEATHSIG``); everywhere, a daemon thread also
+    checks that the parent is still this process's parent.
+    """
+    import signal
+    import threading
+
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        pr_set_pdeathsig = 1
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(pr_set_pdeathsig, signal.SIGKILL)
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_seconds)
+        os._exit(1)
+
+    if os.getppid() != parent:  # the parent died before the death signal was armed
+        os._exit(1)
+    threading.Thread(target=watch, name="die-with-parent", daemon=True).start()
+
+
 def _local(jobs: list[Job], workers: int) -> Iterable[dict[str, Any]]:
     # spawn: a fresh interpreter per worker, so no torch thread pool is inherited by fork.
     # Workers read the thread variables at start-up; the caller's are restored afterwards.
     saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
     os.environ.update(dict.fromkeys(saved, "1"))
     try:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        with ProcessPoolExecutor(
+            max_workers=workers,
+            mp_context=get_context("spawn"),
+            initializer=die_with_parent,
+            initargs=(os.getpid(),),
+        ) as pool:
             futures = [pool.submit(run_job, job) for job in jobs]
             for future in as_completed(futures):
                 yield future.result()
@@ -158,12 +236,18 @@ def run_sweep(
     address: str | None = None,
     progress: bool = True,
     on_result: Callable[[dict[str, Any]], None] | None = None,
+    force: bool = False,
 ) -> list[dict[str, Any]]:
-    """Run ``jobs`` on ``backend``; writes ``OUT/sweep.json`` after every finished job."""
+    """Run ``jobs`` on ``backend``; writes ``OUT/sweep.json`` after every finished job.
+
+    Existing runs are checked against the jobs first (:func:`check_existing`; ``force``
+    moves stale ones aside).
+    """
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose from: {', '.join(BACKENDS)}")
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
+    check_existing(jobs, force)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     stream = _local(jobs, workers) if backend == "local" else _ray(jobs, workers, address)

@@ -76,6 +76,10 @@ def check_seed(seed: int, name: str = "seed") -> int:
     return seed
 
 
+class NonFiniteAction(ValueError):
+    """A controller asked for a non-finite δu; the simulator refused it and changed nothing."""
+
+
 def check_action(delta_u: Tensor, num_envs: int, m: int) -> Tensor:
     """δu as a float tensor (N, m), or a ValueError for a wrong shape or a non-finite entry."""
     if not isinstance(delta_u, Tensor):
@@ -87,7 +91,9 @@ def check_action(delta_u: Tensor, num_envs: int, m: int) -> Tensor:
         finite = torch.isfinite(delta_u).all(dim=-1)
         if not bool(finite.all()):
             bad = (~finite).nonzero().flatten()[:8].tolist()
-            raise ValueError(f"delta_u is not finite in environment(s) {bad}; no state was changed")
+            raise NonFiniteAction(
+                f"delta_u is not finite in environment(s) {bad}; no state was changed"
+            )
     return delta_u
 
 

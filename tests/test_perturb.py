@@ -140,3 +140,65 @@ def test_sim2real_command(tmp_path, capsys):
     assert (out / "sim2real.png").is_file()
     assert main(["sim2real", str(car), "--out", str(out)]) == 2
     assert "the protocol is for the turtlebot" in capsys.readouterr().err
+
+
+def _config_only_run(path, system="car", seed=0, preset="smoke", total_steps=3000):
+    """A run directory holding only its config: enough for what runs before any evaluation."""
+    import json
+
+    path.mkdir(parents=True)
+    config = {"system": system, "algo": "ppo", "seed": seed, "preset": preset}
+    (path / "config.json").write_text(json.dumps({**config, "total_steps": total_steps}))
+    return str(path)
+
+
+def test_robustness_keeps_presets_and_budgets_apart(tmp_path, monkeypatch):
+    from cac.experiments import robustness
+
+    runs = [
+        _config_only_run(tmp_path / "a", seed=0),
+        _config_only_run(tmp_path / "b", seed=1),
+        _config_only_run(tmp_path / "c", seed=0, preset="quick", total_steps=2_000_000),
+    ]
+    mauc = {runs[0]: 1.0, runs[1]: 3.0, runs[2]: 10.0}
+    summary = {"mauc_ci95": 0.0, "terminated_fraction": 0.0}
+    # The pooling is under test, not the evaluation: each run scores a fixed MAUC.
+    monkeypatch.setattr(
+        robustness,
+        "evaluate_run",
+        lambda run, bank, perturbation: {**summary, "mauc_mean": mauc[run]},
+    )
+    result = robustness.robustness_sweep(runs, "noise", [0.0], tmp_path / "out")
+    assert "| car | ppo | smoke | 3,000 | 2 | 2.00 ± " in result["table"]
+    assert "| car | ppo | quick | 2,000,000 | 1 | 10.00 |" in result["table"]
+    assert {(r["preset"], r["total_steps"]) for r in result["rows"]} == {
+        ("smoke", 3000),
+        ("quick", 2_000_000),
+    }
+
+
+def test_robustness_refuses_a_run_counted_twice(tmp_path, capsys):
+    from cac.cli import main
+
+    car = _config_only_run(tmp_path / "car")
+    copy = _config_only_run(tmp_path / "copy-of-car")
+    rob = ["--vary", "noise", "--levels", "0", "--out", str(tmp_path / "rob")]
+    for again in (car, f"{car}/"):
+        assert main(["robustness", car, again, *rob]) == 2
+        assert (
+            f"{car} and {again} are the same run directory given twice" in capsys.readouterr().err
+        )
+    assert main(["robustness", car, copy, *rob]) == 2
+    err = capsys.readouterr().err
+    assert car in err and copy in err and "would count seed 0 twice" in err
+    assert not (tmp_path / "rob").exists()
+
+
+def test_sim2real_refuses_a_run_counted_twice(tmp_path, capsys):
+    from cac.cli import main
+
+    tb = _config_only_run(tmp_path / "tb", system="turtlebot")
+    tb_copy = _config_only_run(tmp_path / "tb-copy", system="turtlebot")
+    assert main(["sim2real", tb, tb_copy, "--out", str(tmp_path / "s2r")]) == 2
+    err = capsys.readouterr().err
+    assert tb in err and tb_copy in err and "would count seed 0 twice" in err

@@ -81,15 +81,17 @@ def test_plan_rejects_unknown_names(tmp_path):
     assert jobs[0].out.endswith("runs/car/cac-no-entropy/seed0")
 
 
-def _fake_run(root, method, system, seed, mauc, ms, entropy=True):
-    run = root / f"{system}-{method}-{seed}"
+def _fake_run(
+    root, method, system, seed, mauc, ms, entropy=True, preset="quick", total_steps=1000, name=None
+):
+    run = root / (name or f"{system}-{method}-{seed}")
     (run / "test").mkdir(parents=True)
     config = {
         "system": system,
         "algo": "cac" if method.startswith("cac") else method,
         "seed": seed,
-        "preset": "quick",
-        "total_steps": 1000,
+        "preset": preset,
+        "total_steps": total_steps,
         "cac": {"cmg_entropy": entropy},
     }
     (run / "config.json").write_text(json.dumps(config))
@@ -134,9 +136,52 @@ def test_report_numbers_equal_a_hand_computation(tmp_path):
     built = build_report(tmp_path / "runs", tmp_path / "report")
     assert built["runs"] == 8
     md = (tmp_path / "report" / "table1.md").read_text()
-    assert "| cac | 4.00 ± 4" in md and "cac-no-entropy" in md
+    assert "| cac | car | quick | 1,000 | 4 | 4.00 ± 4" in md and "cac-no-entropy" in md
     curves = pd.read_csv(tmp_path / "report" / "figure2_curves.csv")
     assert set(curves["method"]) == {"cac", "cac-no-entropy"}
+
+
+def test_report_keeps_presets_and_budgets_apart(tmp_path):
+    runs = tmp_path / "runs"
+    for seed, value in enumerate([1.0, 3.0]):
+        _fake_run(runs, "ppo", "car", seed, value, 0.05)
+    _fake_run(runs, "ppo", "car", 0, 10.0, 0.05, preset="smoke", total_steps=3000, name="smoke")
+    _fake_run(runs, "ppo", "car", 0, 20.0, 0.05, total_steps=2000, name="longer")
+    table = table1(find_runs(runs)[0])
+    rows = {(r.preset, r.total_steps): r for r in table.itertuples()}
+    assert set(rows) == {("quick", 1000), ("quick", 2000), ("smoke", 3000)}
+    assert (rows["quick", 1000].seeds, rows["quick", 1000].mauc_mean) == (2, 2.0)
+    assert rows["quick", 1000].seed_list == "0, 1"
+    assert (rows["smoke", 3000].seeds, rows["smoke", 3000].mauc_mean) == (1, 10.0)
+    assert list(table["preset"]) == ["smoke", "quick", "quick"]  # preset order, then budget
+
+    build_report(runs, tmp_path / "report")
+    md = (tmp_path / "report" / "table1.md").read_text()
+    assert "| ppo | car | quick | 1,000 | 2 | 2.00 ±" in md
+    assert "| ppo | car | smoke | 3,000 | 1 | 10.00 |" in md
+    readme = (tmp_path / "report" / "README.md").read_text()
+    assert "Rows are per (method, system, preset, budget)" in readme
+    assert "| ppo | car | quick | 1,000 | 2 | 0, 1 | 1,000 |" in readme
+    assert "ppo on car (smoke, 3,000 steps; quick, 1,000 steps; quick, 2,000 steps)" in readme
+    curves = pd.read_csv(tmp_path / "report" / "figure2_curves.csv")
+    assert set(zip(curves["preset"], curves["total_steps"], strict=True)) == set(rows)
+
+
+def test_report_refuses_a_run_counted_twice(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    _fake_run(runs, "ppo", "car", 0, 1.0, 0.05)
+    _fake_run(runs, "ppo", "car", 1, 2.0, 0.05)
+    _fake_run(runs, "ppo", "car", 0, 1.0, 0.05, name="copy-of-seed0")
+    with pytest.raises(ValueError, match=r"car-ppo-0 and .*copy-of-seed0 are both ppo on car"):
+        table1(find_runs(runs)[0])
+    assert main(["report", str(runs), "--out", str(tmp_path / "report")]) == 2
+    err = capsys.readouterr().err
+    assert "would count seed 0 twice" in err and "copy-of-seed0" in err and "car-ppo-0" in err
+    assert not (tmp_path / "report" / "table1.md").exists()
+    # Another preset, budget or seed is another run, not a copy.
+    _fake_run(runs, "ppo", "car", 0, 1.0, 0.05, name="copy-of-seed0-smoke", preset="smoke")
+    (runs / "copy-of-seed0" / "summary.json").unlink()
+    assert len(table1(find_runs(runs)[0])) == 2
 
 
 def test_report_without_runs_is_an_error(tmp_path, capsys):

@@ -2,17 +2,27 @@
 
 The report reads only each run's ``config.json``, ``summary.json`` and ``test/`` tables, so it
 can be rebuilt at any time and from runs made on other machines.
+
+A row of the table pools the seeds of one (method, system, preset, budget) and nothing more:
+runs of the same method and system with another preset or another ``total_steps`` are another
+row, and Figures 2 and 6 draw one curve per row. Two runs of one (system, method, seed, preset,
+budget) are refused rather than pooled, since the mean would count that seed twice; robustness
+and sim-to-real refuse them through the same :func:`refuse_duplicates`.
 """
 
 from __future__ import annotations
 
 import platform
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
+from cac.algos.config import TrainConfig
+from cac.algos.methods import method_of
+from cac.algos.presets import PRESETS
 from cac.eval.metrics import mean_ci95
 from cac.io import atomic_write, write_text
 from cac.runs import RunRecord, find_runs
@@ -21,6 +31,38 @@ METHOD_ORDER = ("cac", "cac-no-entropy", "c3m", "ppo", "sd-lqr", "lqr")
 SYSTEM_ORDER = ("car", "pvtol", "neurallander", "quadrotor", "turtlebot")
 COLOURS = dict(zip(METHOD_ORDER, ("C0", "C0", "C2", "C3", "C4", "C5"), strict=True))
 """One colour per method in every panel (the ablation shares CAC's, dashed)."""
+
+ROW = ("method", "system", "preset", "total_steps")
+"""What one table row holds fixed; it pools the seeds of its runs and nothing else."""
+
+RunIdentity = tuple[str, str, int, str, int]
+"""(system, method, seed, preset, total_steps): two runs of one identity are one seed twice."""
+
+
+def run_identity(config: TrainConfig) -> RunIdentity:
+    """The identity of the run trained with ``config``."""
+    return (config.system, method_of(config), config.seed, config.preset, config.total_steps)
+
+
+def refuse_duplicates(runs: Iterable[tuple[str | Path, TrainConfig]]) -> None:
+    """Raise ``ValueError`` naming both paths when two (path, config) runs share an identity.
+
+    A copied or re-run directory would otherwise enter a mean as a second seed.
+    """
+    seen: dict[RunIdentity, str | Path] = {}
+    for path, config in runs:
+        identity = run_identity(config)
+        if identity in seen:
+            first = seen[identity]
+            system, method, seed, preset, steps = identity
+            what = f"{method} on {system}, seed {seed}, preset {preset}, {steps:,} steps"
+            if Path(first).resolve() == Path(path).resolve():
+                raise ValueError(f"{first} and {path} are the same run directory given twice")
+            raise ValueError(
+                f"{first} and {path} are both {what}: pooling them would count seed {seed} "
+                "twice; remove or move one of them"
+            )
+        seen[identity] = path
 
 
 def interquartile_mean(values: np.ndarray) -> float:
@@ -47,50 +89,70 @@ def _ordered(values, order) -> list[str]:
     return known + sorted(set(values) - set(known))
 
 
+def _rank(value: str, order: tuple[str, ...]) -> tuple[int, str]:
+    """Sort key: the known names in ``order``, then the others alphabetically."""
+    return (order.index(value), "") if value in order else (len(order), value)
+
+
+def _row_key(key: tuple[Any, ...]) -> tuple[Any, ...]:
+    """Sort key of a (method, system, preset, total_steps) row."""
+    method, system, preset, steps = key
+    return (_rank(method, METHOD_ORDER), _rank(system, SYSTEM_ORDER), _rank(preset, PRESETS), steps)
+
+
+def _rows(frame: pd.DataFrame) -> list[tuple[tuple[Any, ...], pd.DataFrame]]:
+    """The runs of ``frame`` grouped by :data:`ROW`, in method, system, preset, budget order."""
+    groups = [(tuple(key), group) for key, group in frame.groupby(list(ROW), sort=False)]
+    return sorted(groups, key=lambda g: _row_key(g[0]))
+
+
+def _seed_list(seeds: Iterable[int]) -> str:
+    return ", ".join(str(s) for s in sorted(seeds))
+
+
 def table1(runs: list[RunRecord]) -> pd.DataFrame:
-    """One row per (method, system): MAUC over seeds (mean, 95% CI, IQM, bootstrap CI), ms."""
-    rows = []
+    """One row per (method, system, preset, budget): MAUC over seeds (mean, 95% CI, IQM,
+    bootstrap CI), ms; duplicate runs are refused (:func:`refuse_duplicates`)."""
+    refuse_duplicates((r.path, r.config) for r in runs)
     frame = pd.DataFrame(
         [
             {
                 "method": r.method,
                 "system": r.system,
+                "preset": r.preset,
+                "total_steps": r.total_steps,
                 "seed": r.seed,
                 "mauc": r.summary["mauc_mean"],
                 "ms": r.summary["inference_ms"],
                 "steps": r.summary.get("env_steps"),
-                "preset": r.preset,
             }
             for r in runs
         ]
     )
     if frame.empty:
         return pd.DataFrame()
-    for method in _ordered(frame["method"].unique(), METHOD_ORDER):
-        for system in _ordered(frame["system"].unique(), SYSTEM_ORDER):
-            group = frame[(frame["method"] == method) & (frame["system"] == system)]
-            if group.empty:
-                continue
-            values = group["mauc"].to_numpy()
-            mean, half = mean_ci95(values)
-            low, high = bootstrap_ci(values)
-            rows.append(
-                {
-                    "method": method,
-                    "system": system,
-                    "seeds": len(group),
-                    "mauc_mean": mean,
-                    "mauc_ci95": half,
-                    "mauc_iqm": interquartile_mean(values),
-                    "mauc_iqm_low": low,
-                    "mauc_iqm_high": high,
-                    "inference_ms": float(group["ms"].median()),
-                    "env_steps": int(group["steps"].max())
-                    if group["steps"].notna().any()
-                    else None,
-                    "preset": ",".join(sorted(group["preset"].unique())),
-                }
-            )
+    rows = []
+    for (method, system, preset, budget), group in _rows(frame):
+        values = group["mauc"].to_numpy()
+        mean, half = mean_ci95(values)
+        low, high = bootstrap_ci(values)
+        rows.append(
+            {
+                "method": method,
+                "system": system,
+                "preset": preset,
+                "total_steps": int(budget),
+                "seeds": len(group),
+                "seed_list": _seed_list(group["seed"]),
+                "mauc_mean": mean,
+                "mauc_ci95": half,
+                "mauc_iqm": interquartile_mean(values),
+                "mauc_iqm_low": low,
+                "mauc_iqm_high": high,
+                "inference_ms": float(group["ms"].median()),
+                "env_steps": int(group["steps"].max()) if group["steps"].notna().any() else None,
+            }
+        )
     return pd.DataFrame(rows)
 
 
@@ -100,47 +162,44 @@ def _cell(row: pd.Series, latex: bool = False) -> str:
     return f"{row['mauc_mean']:.2f}{ci}"
 
 
+def _iqm_cell(row: pd.Series) -> str:
+    return f"{row['mauc_iqm']:.2f} [{row['mauc_iqm_low']:.2f}, {row['mauc_iqm_high']:.2f}]"
+
+
 def table_markdown(table: pd.DataFrame) -> str:
-    systems = _ordered(table["system"].unique(), SYSTEM_ORDER)
-    head = "| method | " + " | ".join(systems) + " | " + " | ".join(f"ms: {s}" for s in systems)
-    lines = [head + " |", "|---|" + "---:|" * (2 * len(systems))]
-    for method in _ordered(table["method"].unique(), METHOD_ORDER):
-        sub = table[table["method"] == method].set_index("system")
-        cells = [_cell(sub.loc[s]) if s in sub.index else "–" for s in systems]
-        ms = [f"{sub.loc[s, 'inference_ms']:.3g}" if s in sub.index else "–" for s in systems]
-        lines.append(f"| {method} | " + " | ".join(cells + ms) + " |")
-    lines += ["", "Interquartile mean over seeds [bootstrap 95% CI]:", ""]
-    lines += ["| method | " + " | ".join(systems) + " |", "|---|" + "---:|" * len(systems)]
-    for method in _ordered(table["method"].unique(), METHOD_ORDER):
-        sub = table[table["method"] == method].set_index("system")
-        cells = [
-            f"{sub.loc[s, 'mauc_iqm']:.2f} [{sub.loc[s, 'mauc_iqm_low']:.2f}, "
-            f"{sub.loc[s, 'mauc_iqm_high']:.2f}]"
-            if s in sub.index
-            else "–"
-            for s in systems
-        ]
-        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    """Table 1 as Markdown: one line per row of :func:`table1`."""
+    lines = [
+        "| method | system | preset | budget | seeds | MAUC | IQM [bootstrap 95% CI] | ms |",
+        "|---|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for _, row in table.iterrows():
+        lines.append(
+            f"| {row['method']} | {row['system']} | {row['preset']} | {row['total_steps']:,} | "
+            f"{row['seeds']} | {_cell(row)} | {_iqm_cell(row)} | {row['inference_ms']:.3g} |"
+        )
     return "\n".join(lines) + "\n"
 
 
 def table_latex(table: pd.DataFrame) -> str:
-    systems = _ordered(table["system"].unique(), SYSTEM_ORDER)
+    """Table 1 as a LaTeX tabular: one line per row of :func:`table1`."""
     lines = [
-        r"\begin{tabular}{l" + "r" * (2 * len(systems)) + "}",
+        r"\begin{tabular}{lllrrrrr}",
         r"\toprule",
-        "method & "
-        + " & ".join(systems)
-        + " & "
-        + " & ".join(f"ms: {s}" for s in systems)
-        + r" \\",
+        r"method & system & preset & budget & seeds & MAUC & IQM [95\% CI] & ms \\",
         r"\midrule",
     ]
-    for method in _ordered(table["method"].unique(), METHOD_ORDER):
-        sub = table[table["method"] == method].set_index("system")
-        cells = [_cell(sub.loc[s], latex=True) if s in sub.index else "--" for s in systems]
-        ms = [f"{sub.loc[s, 'inference_ms']:.3g}" if s in sub.index else "--" for s in systems]
-        lines.append(method.replace("-", "{-}") + " & " + " & ".join(cells + ms) + r" \\")
+    for _, row in table.iterrows():
+        cells = [
+            row["method"].replace("-", "{-}"),
+            row["system"],
+            row["preset"],
+            f"{row['total_steps']:,}",
+            str(row["seeds"]),
+            _cell(row, latex=True),
+            _iqm_cell(row),
+            f"{row['inference_ms']:.3g}",
+        ]
+        lines.append(" & ".join(cells) + r" \\")
     lines += [r"\bottomrule", r"\end{tabular}"]
     return "\n".join(lines) + "\n"
 
@@ -156,25 +215,44 @@ def error_curves(runs: list[RunRecord]) -> pd.DataFrame:
             time=("time", "first"), norm_error=("norm_error", "mean")
         )
         curve["method"], curve["system"], curve["seed"] = r.method, r.system, r.seed
+        curve["preset"], curve["total_steps"] = r.preset, r.total_steps
         rows.append(curve)
     return pd.concat(rows, ignore_index=True) if rows else pd.DataFrame()
 
 
+def _curve_styles(keys: list[tuple[Any, ...]]) -> dict[tuple[Any, ...], tuple[str, str]]:
+    """(label, line style) of each (method, system, preset, total_steps) row in one panel.
+
+    A method with one row in the panel is labelled by its name alone; one with several is
+    labelled with the preset and budget of each, in its colour but another line style.
+    """
+    styles = {}
+    for method in dict.fromkeys(k[0] for k in keys):
+        own = [k for k in keys if k[0] == method]
+        for i, key in enumerate(own):
+            base = "--" if method == "cac-no-entropy" else "-"
+            style = base if i == 0 else (":", "-.")[(i - 1) % 2]
+            label = method if len(own) == 1 else f"{method} ({key[2]}, {key[3]:,} steps)"
+            styles[key] = (label, style)
+    return styles
+
+
 def figure2(curves: pd.DataFrame, out: Path) -> list[Path]:
-    """Normalised tracking error over time: mean and 95% band over seeds, a panel per system."""
+    """Normalised tracking error over time: mean and 95% band over the seeds of each table row,
+    a panel per system."""
     from cac.eval.plots import plt, save_figure
 
     systems = _ordered(curves["system"].unique(), SYSTEM_ORDER)
     fig, axes = plt.subplots(1, len(systems), figsize=(4 * len(systems), 3.2), squeeze=False)
     for ax, system in zip(axes[0], systems, strict=True):
-        sub = curves[curves["system"] == system]
-        for method in _ordered(sub["method"].unique(), METHOD_ORDER):
-            m = sub[sub["method"] == method]
+        rows = _rows(curves[curves["system"] == system])
+        styles = _curve_styles([key for key, _ in rows])
+        for key, m in rows:
             stats = m.groupby("time")["norm_error"].agg(["mean", "std", "count"]).reset_index()
             half = 1.96 * stats["std"].fillna(0) / np.sqrt(stats["count"])
-            style = "--" if method == "cac-no-entropy" else "-"
-            colour = COLOURS.get(method, "C7")
-            ax.plot(stats["time"], stats["mean"], style, color=colour, label=method)
+            label, style = styles[key]
+            colour = COLOURS.get(key[0], "C7")
+            ax.plot(stats["time"], stats["mean"], style, color=colour, label=label)
             ax.fill_between(
                 stats["time"], stats["mean"] - half, stats["mean"] + half, alpha=0.2, color=colour
             )
@@ -188,7 +266,8 @@ def figure2(curves: pd.DataFrame, out: Path) -> list[Path]:
 
 
 def figure6(runs: list[RunRecord], out: Path) -> list[Path]:
-    """Trajectories of every method on one shared test reference (reference 0, error 0)."""
+    """Trajectories on one shared test reference (reference 0, error 0): the lowest seed of
+    each table row."""
     from cac.eval.plots import plt, save_figure
     from cac.systems import make_system
 
@@ -198,11 +277,13 @@ def figure6(runs: list[RunRecord], out: Path) -> list[Path]:
         spec = make_system(system).spec
         a, b = (spec.state_names[i] for i in spec.position_idx[:2])
         drawn_reference = False
-        chosen: dict[str, RunRecord] = {}
+        chosen: dict[tuple[Any, ...], RunRecord] = {}
         for r in sorted((r for r in runs if r.system == system), key=lambda r: r.seed):
-            chosen.setdefault(r.method, r)
-        for method in _ordered(chosen, METHOD_ORDER):
-            r = chosen[method]
+            chosen.setdefault((r.method, r.system, r.preset, r.total_steps), r)
+        keys = sorted(chosen, key=_row_key)
+        styles = _curve_styles(keys)
+        for key in keys:
+            r = chosen[key]
             episodes = pd.read_csv(r.paths.evaluation("test") / "episodes.csv")
             pick = episodes[(episodes["reference"] == 0) & (episodes["initial_error"] == 0)]
             episode = int(pick["episode"].iloc[0])
@@ -211,14 +292,13 @@ def figure6(runs: list[RunRecord], out: Path) -> list[Path]:
             if not drawn_reference:
                 ax.plot(steps[f"xref_{a}"], steps[f"xref_{b}"], "k--", lw=2, label="reference")
                 drawn_reference = True
-            style = "--" if method == "cac-no-entropy" else "-"
-            colour = COLOURS.get(method, "C7")
+            label, style = styles[key]
             ax.plot(
                 steps[f"x_{a}"],
                 steps[f"x_{b}"],
                 style,
-                color=colour,
-                label=f"{method} (seed {r.seed})",
+                color=COLOURS.get(r.method, "C7"),
+                label=f"{label} (seed {r.seed})",
             )
         ax.set_title(system)
         ax.set_xlabel(a)
@@ -227,6 +307,40 @@ def figure6(runs: list[RunRecord], out: Path) -> list[Path]:
         ax.legend(fontsize=7)
     fig.tight_layout()
     return save_figure(fig, out / "figure6_trajectories", ("png", "pdf"))
+
+
+def pooling_markdown(table: pd.DataFrame) -> str:
+    """What each row of ``table`` pools (seeds, preset, budget), and which (method, system)
+    pairs were split into several rows."""
+    lines = [
+        "Rows are per (method, system, preset, budget): each pools the seeds below and nothing "
+        "else, and two runs of one (system, method, seed, preset, budget) are refused. "
+        "Env-steps: simulated steps of a run (every step counted, model data included), the "
+        "largest of the row.",
+        "",
+        "| method | system | preset | budget | seeds | which seeds | env-steps |",
+        "|---|---|---|---:|---:|---|---:|",
+    ]
+    for _, row in table.iterrows():
+        steps = "–" if pd.isna(row["env_steps"]) else f"{int(row['env_steps']):,}"
+        lines.append(
+            f"| {row['method']} | {row['system']} | {row['preset']} | {row['total_steps']:,} | "
+            f"{row['seeds']} | {row['seed_list']} | {steps} |"
+        )
+    split = [
+        f"{method} on {system} ("
+        + "; ".join(f"{r['preset']}, {r['total_steps']:,} steps" for _, r in group.iterrows())
+        + ")"
+        for (method, system), group in table.groupby(["method", "system"], sort=False)
+        if len(group) > 1
+    ]
+    lines += [
+        "",
+        "Split into rows by preset or budget: " + ", ".join(split) + "."
+        if split
+        else "No method has runs of more than one preset or budget on one system.",
+    ]
+    return "\n".join(lines) + "\n"
 
 
 def build_report(root: str | Path, out: str | Path) -> dict[str, Any]:
@@ -250,8 +364,6 @@ def build_report(root: str | Path, out: str | Path) -> dict[str, Any]:
     atomic_write(out / "figure2_curves.csv", lambda p: curves.to_csv(p, index=False))
     figures = [*figure2(curves, out), *figure6(runs, out)]
     systems = _ordered({r.system for r in runs}, SYSTEM_ORDER)
-    budgets = table.pivot_table(index="method", columns="system", values="env_steps", aggfunc="max")
-    seeds = sorted({r.seed for r in runs})
     lines = [
         "# Table 1 and Figures 2 and 6",
         "",
@@ -263,14 +375,14 @@ def build_report(root: str | Path, out: str | Path) -> dict[str, Any]:
         + ", ".join(f"{s}: {bank_seed(s, 'test')}" for s in systems)
         + "), deterministic actions; the policy of each run chosen on its validation bank. "
         "Mean ± 1.96·s/√n over seeds (n = seeds), then the interquartile mean with a "
-        "percentile-bootstrap 95% interval. ms: median single-state inference time, one thread.",
+        "percentile-bootstrap 95% interval. ms: median single-state inference time, one thread. "
+        "Budget: the run's `total_steps`.",
         "",
         markdown,
-        f"Seeds: {seeds}. Presets: {', '.join(sorted({r.preset for r in runs}))}.",
-        "",
-        "Simulated env-steps per run (every step counted, model data included):",
-        "",
-        _frame_markdown(budgets),
+        pooling_markdown(table),
+        "Figure 2 draws the mean over the seeds of each row, Figure 6 the lowest seed of each "
+        "row; a method with several rows on one system is labelled with their presets and "
+        "budgets.",
         "",
         f"Versions: cac {cac.__version__}, torch {torch.__version__}, "
         f"python {platform.python_version()}, {platform.platform()}.",
@@ -292,13 +404,3 @@ def build_report(root: str | Path, out: str | Path) -> dict[str, Any]:
             ]
         ),
     }
-
-
-def _frame_markdown(frame: pd.DataFrame) -> str:
-    """A small pivot table as Markdown (pandas' own needs the optional tabulate)."""
-    columns = [str(c) for c in frame.columns]
-    lines = ["| | " + " | ".join(columns) + " |", "|---|" + "---:|" * len(columns)]
-    for index, row in frame.iterrows():
-        cells = ["–" if pd.isna(v) else f"{int(v):,}" for v in row]
-        lines.append(f"| {index} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)

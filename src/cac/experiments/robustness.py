@@ -1,4 +1,8 @@
-"""MAUC against the level of one perturbation, for several runs side by side."""
+"""MAUC against the level of one perturbation, for several runs side by side.
+
+As in the report, a row (and a curve) pools the runs of one (system, method, preset, budget)
+over seeds, and two runs of one (system, method, seed, preset, budget) are refused.
+"""
 
 from __future__ import annotations
 
@@ -10,8 +14,12 @@ import pandas as pd
 from cac.algos.methods import method_of
 from cac.eval.metrics import mean_ci95
 from cac.eval.perturb import parse_perturbation
+from cac.experiments.report import refuse_duplicates
 from cac.io import atomic_write, write_text
 from cac.runs import evaluate_run, load_run_config
+
+ROW = ["system", "method", "preset", "total_steps"]
+"""What one row of the table holds fixed; it pools the seeds of its runs and nothing else."""
 
 
 def _spec(vary: str, level: float, base: str) -> str:
@@ -31,12 +39,16 @@ def _spec(vary: str, level: float, base: str) -> str:
 def robustness_sweep(
     runs: list[str], vary: str, levels: list[float], out: str | Path, base: str = ""
 ) -> dict[str, Any]:
-    """Evaluate every run at every level; write robustness.{csv,md,png} to ``out``."""
+    """Evaluate every run at every level; write robustness.{csv,md,png} to ``out``.
+
+    Raises ``ValueError`` before evaluating anything when two of ``runs`` are one run.
+    """
+    configs = [load_run_config(run) for run in runs]
+    refuse_duplicates(zip(runs, configs, strict=True))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    for run in runs:
-        config = load_run_config(run)
+    for run, config in zip(runs, configs, strict=True):
         method = method_of(config)
         for level in levels:
             spec = _spec(vary, level, base)
@@ -47,6 +59,8 @@ def robustness_sweep(
                     "method": method,
                     "system": config.system,
                     "seed": config.seed,
+                    "preset": config.preset,
+                    "total_steps": config.total_steps,
                     "vary": vary,
                     "level": level,
                     "perturbation": spec,
@@ -57,16 +71,18 @@ def robustness_sweep(
             )
     frame = pd.DataFrame(rows)
     atomic_write(out / "robustness.csv", lambda p: frame.to_csv(p, index=False))
-    lines = [f"MAUC on the test bank against {vary} (mean ± 95% CI over runs of each method)", ""]
-    header = "| system | method | runs | " + " | ".join(f"{lv:g}" for lv in levels) + " |"
-    lines += [header, "|---|---|---:|" + "---:|" * len(levels)]
-    for (system, method), group in frame.groupby(["system", "method"], sort=False):
+    lines = [f"MAUC on the test bank against {vary} (mean ± 95% CI over the runs of each row)", ""]
+    header = "| system | method | preset | budget | runs | "
+    lines += [header + " | ".join(f"{lv:g}" for lv in levels) + " |"]
+    lines += ["|---|---|---|---:|---:|" + "---:|" * len(levels)]
+    for (system, method, preset, budget), group in frame.groupby(ROW, sort=False):
         cells = []
         for level in levels:
             mean, half = mean_ci95(group[group["level"] == level]["mauc"].to_numpy())
             cells.append(f"{mean:.2f}" + (f" ± {half:.2f}" if half is not None else ""))
         runs_n = group["run"].nunique()
-        lines.append(f"| {system} | {method} | {runs_n} | " + " | ".join(cells) + " |")
+        row = f"| {system} | {method} | {preset} | {budget:,} | {runs_n} | "
+        lines.append(row + " | ".join(cells) + " |")
     table = "\n".join(lines)
     write_text(out / "robustness.md", table + "\n")
     _plot(frame, vary, out / "robustness.png")
@@ -81,9 +97,13 @@ def _plot(frame: pd.DataFrame, vary: str, path: Path) -> None:
     fig, axes = plt.subplots(1, len(systems), figsize=(4.5 * len(systems), 3.5), squeeze=False)
     for ax, system in zip(axes[0], systems, strict=True):
         sub = frame[frame["system"] == system]
-        for method, group in sub.groupby("method", sort=False):
+        rows = sub.groupby(ROW[1:], sort=False)
+        # A method's name alone labels its curve unless it has runs of several presets/budgets.
+        several = sub[ROW[1:]].drop_duplicates()["method"].value_counts() > 1
+        for (method, preset, budget), group in rows:
             stats = group.groupby("level")["mauc"].mean()
-            ax.plot(stats.index, stats.to_numpy(), "o-", label=method)
+            label = f"{method} ({preset}, {budget:,} steps)" if several[method] else method
+            ax.plot(stats.index, stats.to_numpy(), "o-", label=label)
         ax.set_title(system)
         ax.set_xlabel(vary)
         ax.set_ylabel("MAUC (test bank)")

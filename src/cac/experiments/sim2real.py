@@ -22,6 +22,7 @@ from cac.eval.banks import EvalBank
 from cac.eval.harness import evaluate
 from cac.eval.metrics import mean_ci95
 from cac.eval.perturb import Perturbation, perturb
+from cac.experiments.report import refuse_duplicates
 from cac.io import atomic_write, write_text
 from cac.runs import load_controller, load_run_config
 from cac.sim.references import pattern_references
@@ -64,17 +65,23 @@ def protocol_bank(pattern: str = "sine", seed: int = 0) -> EvalBank:
 def sim_to_real(
     runs: list[str], out: str | Path, draws: int = 10, pattern: str = "sine", seed: int = 0
 ) -> dict[str, Any]:
-    """MAUC of every run on ``draws`` real-robot draws; writes sim2real.{csv,md,png}."""
+    """MAUC of every run on ``draws`` real-robot draws; writes sim2real.{csv,md,png}.
+
+    Raises ``ValueError`` before evaluating anything when a run is not a TurtleBot run or two
+    of ``runs`` are one run (the mean over a method's runs would count its seed twice).
+    """
+    configs = [load_run_config(run) for run in runs]
+    for run, config in zip(runs, configs, strict=True):
+        if config.system != "turtlebot":
+            raise ValueError(f"{run} is a {config.system} run; the protocol is for the turtlebot")
+    refuse_duplicates(zip(runs, configs, strict=True))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     system = make_system("turtlebot")
     bank = protocol_bank(pattern, seed)
     rows: list[dict[str, Any]] = []
     trajectories: dict[str, Any] = {}
-    for run in runs:
-        config = load_run_config(run)
-        if config.system != "turtlebot":
-            raise ValueError(f"{run} is a {config.system} run; the protocol is for the turtlebot")
+    for run, config in zip(runs, configs, strict=True):
         method = method_of(config)
         for draw in [-1, *range(draws)]:
             perturbation = Perturbation() if draw < 0 else real_robot(draw, seed)

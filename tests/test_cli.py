@@ -21,6 +21,20 @@ def test_systems(capsys):
     assert (rows[0]["name"], rows[0]["n"], rows[0]["m"]) == ("car", 4, 2)
 
 
+def test_systems_lists_the_physical_constants(capsys):
+    from cac.systems import make_system
+
+    assert main(["systems", "--json"]) == 0
+    rows = {r["name"]: r for r in _json(capsys)["systems"]}
+    assert rows["car"]["constants"] == {}
+    assert rows["pvtol"]["constants"]["mass"] == make_system("pvtol").params.mass
+    assert rows["turtlebot"]["constants"] == {"c1": 0.9061, "c2": 0.8831, "c3": 0.8548}
+    assert {"n", "m", "dt", "horizon_s", "steps", "state", "control"} <= set(rows["car"])
+    assert main(["systems"]) == 0
+    lines = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()}
+    assert "mass=0.486" in lines["pvtol"] and lines["car"].endswith("none")
+
+
 def test_simulate_writes_tables_plot_and_json(tmp_path, capsys):
     out = tmp_path / "run"
     args = ["simulate", "--system", "car", "--controller", "open-loop", "--out", str(out)]

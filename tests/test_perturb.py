@@ -202,3 +202,23 @@ def test_sim2real_refuses_a_run_counted_twice(tmp_path, capsys):
     assert main(["sim2real", tb, tb_copy, "--out", str(tmp_path / "s2r")]) == 2
     err = capsys.readouterr().err
     assert tb in err and tb_copy in err and "would count seed 0 twice" in err
+
+
+def test_the_readme_perturb_example_applies_to_the_system_it_names():
+    import re
+    from pathlib import Path
+
+    from cac.systems import available_systems
+
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    (line,) = [x for x in readme.splitlines() if x.startswith("cac eval") and "--perturb" in x]
+    spec = line.split("--perturb ")[1].split()[0]
+    comment = line.partition("#")[2]
+    named = [s for s in available_systems() if re.search(rf"\b{s}\b", comment, re.IGNORECASE)]
+    assert len(named) == 1, f"the example should name the system of its run: {line}"
+    system = make_system(named[0])
+    perturbation = parse_perturbation(spec)
+    plant, _ = perturb(system, OpenLoop(system.m), perturbation)
+    for name, factor in perturbation.params.items():
+        scaled = getattr(plant.params, name)
+        assert scaled == pytest.approx(factor * getattr(system.params, name)), name

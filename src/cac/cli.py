@@ -19,6 +19,8 @@ def _print_json(data: dict[str, object]) -> None:
 
 
 def cmd_systems(args: argparse.Namespace) -> int:
+    import dataclasses
+
     from cac.systems import available_systems, make_system
 
     rows: list[dict[str, Any]] = []
@@ -36,17 +38,22 @@ def cmd_systems(args: argparse.Namespace) -> int:
                 "state": list(s.spec.state_names),
                 "control": list(s.spec.control_names),
                 "positions": positions,
+                # The nominal physical constants: the names ``--perturb NAME=factor`` scales.
+                "constants": {
+                    f.name: getattr(s.params, f.name) for f in dataclasses.fields(s.params)
+                },
             }
         )
     if args.json:
         _print_json({"systems": rows})
         return 0
-    print(f"{'system':<14}{'n':>3}{'m':>3}{'dt':>7}{'T (s)':>7}  state / control")
+    print(f"{'system':<14}{'n':>3}{'m':>3}{'dt':>7}{'T (s)':>7}  state / control; constants")
     for r in rows:
         state, control = ", ".join(r["state"]), ", ".join(r["control"])
+        constants = ", ".join(f"{k}={v:g}" for k, v in r["constants"].items()) or "none"
         print(
             f"{r['name']:<14}{r['n']:>3}{r['m']:>3}{r['dt']:>7}{r['horizon_s']:>7}  "
-            f"[{state}] / [{control}]"
+            f"[{state}] / [{control}]; {constants}"
         )
     return 0
 
@@ -367,7 +374,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"cac {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("systems", help="list the systems and their dimensions")
+    p = sub.add_parser("systems", help="list the systems, their dimensions and physical constants")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_systems)
 

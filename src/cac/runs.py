@@ -7,6 +7,7 @@ named in :mod:`cac.rundir`.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -72,6 +73,36 @@ def evaluate_run(
             title=f"{config.system}: {config.algo}, seed {config.seed}",
         ),
     }
+
+
+RunIdentity = tuple[str, str, int, str, int]
+"""(system, method, seed, preset, total_steps): two runs of one identity are one seed twice."""
+
+
+def run_identity(config: TrainConfig) -> RunIdentity:
+    """The identity of the run trained with ``config``."""
+    return (config.system, method_of(config), config.seed, config.preset, config.total_steps)
+
+
+def refuse_duplicates(runs: Iterable[tuple[str | Path, TrainConfig]]) -> None:
+    """Raise ``ValueError`` naming both paths when two (path, config) runs share an identity.
+
+    A copied or re-run directory would otherwise enter a mean as a second seed.
+    """
+    seen: dict[RunIdentity, str | Path] = {}
+    for path, config in runs:
+        identity = run_identity(config)
+        if identity in seen:
+            first = seen[identity]
+            system, method, seed, preset, steps = identity
+            what = f"{method} on {system}, seed {seed}, preset {preset}, {steps:,} steps"
+            if Path(first).resolve() == Path(path).resolve():
+                raise ValueError(f"{first} and {path} are the same run directory given twice")
+            raise ValueError(
+                f"{first} and {path} are both {what}: pooling them would count seed {seed} "
+                "twice; remove or move one of them"
+            )
+        seen[identity] = path
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,7 @@ A row of the table pools the seeds of one (method, system, preset, budget) and n
 runs of the same method and system with another preset or another ``total_steps`` are another
 row, and Figures 2 and 6 draw one curve per row. Two runs of one (system, method, seed, preset,
 budget) are refused rather than pooled, since the mean would count that seed twice; robustness
-and sim-to-real refuse them through the same :func:`refuse_duplicates`.
+and sim-to-real refuse them through the same :func:`cac.runs.refuse_duplicates`.
 """
 
 from __future__ import annotations
@@ -20,12 +20,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from cac.algos.config import TrainConfig
-from cac.algos.methods import method_of
 from cac.algos.presets import PRESETS
 from cac.eval.metrics import mean_ci95
 from cac.io import atomic_write, write_text
-from cac.runs import RunRecord, find_runs
+from cac.runs import RunRecord, find_runs, refuse_duplicates
 
 METHOD_ORDER = ("cac", "cac-no-entropy", "c3m", "ppo", "sd-lqr", "lqr")
 SYSTEM_ORDER = ("car", "pvtol", "neurallander", "quadrotor", "turtlebot")
@@ -34,35 +32,6 @@ COLOURS = dict(zip(METHOD_ORDER, ("C0", "C0", "C2", "C3", "C4", "C5"), strict=Tr
 
 ROW = ("method", "system", "preset", "total_steps")
 """What one table row holds fixed; it pools the seeds of its runs and nothing else."""
-
-RunIdentity = tuple[str, str, int, str, int]
-"""(system, method, seed, preset, total_steps): two runs of one identity are one seed twice."""
-
-
-def run_identity(config: TrainConfig) -> RunIdentity:
-    """The identity of the run trained with ``config``."""
-    return (config.system, method_of(config), config.seed, config.preset, config.total_steps)
-
-
-def refuse_duplicates(runs: Iterable[tuple[str | Path, TrainConfig]]) -> None:
-    """Raise ``ValueError`` naming both paths when two (path, config) runs share an identity.
-
-    A copied or re-run directory would otherwise enter a mean as a second seed.
-    """
-    seen: dict[RunIdentity, str | Path] = {}
-    for path, config in runs:
-        identity = run_identity(config)
-        if identity in seen:
-            first = seen[identity]
-            system, method, seed, preset, steps = identity
-            what = f"{method} on {system}, seed {seed}, preset {preset}, {steps:,} steps"
-            if Path(first).resolve() == Path(path).resolve():
-                raise ValueError(f"{first} and {path} are the same run directory given twice")
-            raise ValueError(
-                f"{first} and {path} are both {what}: pooling them would count seed {seed} "
-                "twice; remove or move one of them"
-            )
-        seen[identity] = path
 
 
 def interquartile_mean(values: np.ndarray) -> float:

@@ -14,9 +14,8 @@ import pandas as pd
 from cac.algos.methods import method_of
 from cac.eval.metrics import mean_ci95
 from cac.eval.perturb import parse_perturbation
-from cac.experiments.report import refuse_duplicates
 from cac.io import atomic_write, write_text
-from cac.runs import evaluate_run, load_run_config
+from cac.runs import evaluate_run, load_run_config, refuse_duplicates
 
 ROW = ["system", "method", "preset", "total_steps"]
 """What one row of the table holds fixed; it pools the seeds of its runs and nothing else."""

@@ -22,9 +22,8 @@ from cac.eval.banks import EvalBank
 from cac.eval.harness import evaluate
 from cac.eval.metrics import mean_ci95
 from cac.eval.perturb import Perturbation, perturb
-from cac.experiments.report import refuse_duplicates
 from cac.io import atomic_write, write_text
-from cac.runs import load_controller, load_run_config
+from cac.runs import load_controller, load_run_config, refuse_duplicates
 from cac.sim.references import pattern_references
 from cac.systems import make_system
 

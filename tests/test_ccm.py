@@ -262,3 +262,96 @@ def test_closed_loop_without_policy_is_open_loop():
     assert torch.count_nonzero(loop.K) == 0
     torch.testing.assert_close(loop.xdot, car.xdot(x, loop.u))
     torch.testing.assert_close(loop.df_dx[:, 0, 2], -x[:, 3] * torch.sin(x[:, 2]))
+
+
+def test_max_form_is_the_largest_violation_on_hand_matrices():
+    # l_pd(−C − εI) for C = diag(0.3, −2, −1) with ε = 0.05: relu(λ_max(C) + ε) = 0.35.
+    C = torch.diag(torch.tensor([0.3, -2.0, -1.0], dtype=torch.float64)).unsqueeze(0)
+    eps = 0.05
+    penalty = l_pd(-C - eps * torch.eye(3, dtype=torch.float64), "max")
+    assert float(penalty) == pytest.approx(0.35)
+    negative = torch.diag(torch.tensor([-0.3, -2.0, -1.0], dtype=torch.float64)).unsqueeze(0)
+    assert float(l_pd(-negative - eps * torch.eye(3, dtype=torch.float64), "max")) == 0.0
+    # A rotated matrix has the same penalty: it depends on eigenvalues only.
+    Q, _ = torch.linalg.qr(torch.randn(3, 3, dtype=torch.float64))
+    rotated = Q @ C @ Q.T
+    assert float(l_pd(-rotated - eps * torch.eye(3, dtype=torch.float64), "max")) == (
+        pytest.approx(0.35)
+    )
+
+
+def test_c3m_form_averages_over_violating_directions_only():
+    # A = diag(−a, b), z = (cos θ, sin θ) uniform: violation a cos²θ − b sin²θ where positive.
+    a, b = 1.0, 3.0
+    A = torch.diag(torch.tensor([-a, b], dtype=torch.float64)).unsqueeze(0)
+    theta = torch.linspace(0, 2 * math.pi, 200_001, dtype=torch.float64)[:-1]
+    v = a * torch.cos(theta) ** 2 - b * torch.sin(theta) ** 2
+    expected = float(v[v > 0].mean())
+    generator = torch.Generator().manual_seed(3)
+    estimate = float(l_pd(A, "c3m", 200_000, generator))
+    assert estimate == pytest.approx(expected, rel=0.01)
+    # The paper's form averages over all directions, so it reports less for the same A.
+    assert float(l_pd(A, "random", 200_000, generator)) < 0.5 * estimate
+    # On random SPD matrices no direction violates: every form is exactly zero.
+    G = torch.randn(16, 4, 4, generator=generator, dtype=torch.float64)
+    spd = G @ G.transpose(-1, -2) + 0.1 * torch.eye(4, dtype=torch.float64)
+    for form in ("random", "eigen", "max", "c3m"):
+        assert float(l_pd(spd, form, 64, generator).abs().max()) == 0.0
+
+
+def _loss(system, **config):
+    generator = torch.Generator().manual_seed(21)
+    x = random_states(system, 8, generator)
+    x_ref, u_ref = _reference(system, x, generator)
+    loop = closed_loop(system, x, x_ref, u_ref).detached()
+    cmg = _cmg(system)
+    return ccm_loss(
+        cmg.W,
+        loop,
+        x,
+        system.state_error(x, x_ref),
+        CCMLossConfig(pd_form="eigen", **config),
+        driftless=system.spec.driftless,
+    )
+
+
+def test_driftless_systems_drop_the_strong_ccm_terms():
+    turtlebot, car = make_system("turtlebot"), make_system("car")
+    assert turtlebot.spec.driftless and not car.spec.driftless
+    assert set(_loss(turtlebot).parts) == {"pd_M", "upper_bound"}
+    assert set(_loss(car).parts) == {"pd_M", "pd_W1", "w2", "upper_bound"}
+    # Why: with f ≡ 0, C_W1 = 2λ·B⊥ᵀWB⊥ is positive definite for every W.
+    C_W1 = _loss(turtlebot).residuals.C_W1
+    assert bool((torch.linalg.eigvalsh(C_W1) > 0).all())
+
+
+def test_squared_w2_is_the_sum_of_squared_frobenius_norms():
+    car = make_system("car")
+    loss = _loss(car, w2_squared=True)
+    norms = torch.linalg.matrix_norm(loss.residuals.C_W2)
+    torch.testing.assert_close(loss.parts["w2"], norms.square().sum(-1).mean())
+
+
+def test_certificate_statistics_of_a_linear_closed_loop():
+    from cac.certificates.statistics import closed_loop_rate, condition_stats, conditions
+    from cac.sim.tracking import Observation
+
+    system = Linear()
+    K0 = torch.tensor([[1.5, 0.7]], dtype=torch.float64)
+
+    def policy(x_, x_ref_, u_ref_, t_):
+        return -(x_ - x_ref_) @ K0.T.to(x_)
+
+    x = torch.tensor([[0.3, -0.2], [1.0, 2.0]], dtype=torch.float64)
+    loop = closed_loop(system, x, torch.zeros_like(x), torch.zeros(2, 1, dtype=x.dtype), policy)
+    # A − BK = [[0, 1], [−2.5, −1.2]]: eigenvalues −0.6 ± i·√(2.5 − 0.36).
+    torch.testing.assert_close(closed_loop_rate(loop), torch.full((2,), -0.6, dtype=x.dtype))
+    cmg = _cmg(system).float()  # condition_stats works in float32, like the networks
+    obs = Observation(x, torch.zeros_like(x), torch.zeros(2, 1, dtype=x.dtype), x[:, :1] * 0)
+    fast = condition_stats(system, cmg, obs, policy, lam=0.5)
+    slow = condition_stats(system, cmg, obs, policy, lam=0.7)
+    assert fast["closed_loop_contracting_fraction"] == 1.0  # −0.6 < −0.5
+    assert slow["closed_loop_contracting_fraction"] == 0.0  # −0.6 > −0.7
+    assert fast["closed_loop_max_real_eig"]["median"] == pytest.approx(-0.6)
+    assert fast["conditions"] == ["C_M", "C_W1", "C_W2"]
+    assert conditions(make_system("turtlebot")) == ("C_M",)

@@ -61,6 +61,10 @@ def test_run_directory_contents_and_budget(tmp_path):
     assert dynamics_steps > 0
     assert summary["env_steps"] == dynamics_steps + len(metrics) * 16 * 16
     assert metrics["validation_mauc"].notna().any()
+    # The CMG is counted: one step per phase, a phase every 3rd update, 64 states a step.
+    phases = -(-len(metrics) // 3)
+    assert summary["cmg_steps"] == phases and summary["cmg_samples"] == 64 * phases
+    assert metrics["cmg_steps"].dropna().iloc[-1] == phases
     payload = load_checkpoint(run / "checkpoint.pt")
     assert payload["run"]["iteration"] == len(metrics)
     assert evaluate_run(run, "validation")["bank"] == "validation"
@@ -149,3 +153,24 @@ def test_tensorboard_events_when_installed(tmp_path):
     pytest.importorskip("tensorboard")
     _train(tmp_path, "run", "ppo").train()
     assert any((tmp_path / "run" / "tensorboard").iterdir())
+
+
+def test_fixed_metric_method_has_cacs_reward_shape_and_no_cmg(tmp_path, capsys):
+    from cac.algos.methods import method_of
+    from cac.runs import load_run_config
+
+    out = tmp_path / "fixed"
+    argv = ["train", "--system", "car", "--algo", "cac-fixed-metric", "--preset", "smoke"]
+    assert main([*argv, "--out", str(out), "--json", "--set", "cac.metric_scale=2.0"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["algo"] == "cac-fixed-metric" and summary["mauc_mean"] > 0
+    names = {p.name for p in out.iterdir()}
+    assert "policy.pt" in names and not {"metric.pt", "dynamics"} & names
+    config = load_run_config(out)
+    assert method_of(config) == "cac-fixed-metric"
+    trainer = Trainer(config, tmp_path / "again", progress=False, log=lambda m: None)
+    error = torch.tensor([[0.5, 0.0, 0.0, 0.0], [1.0, 1.0, 0.0, 1.0]])
+    reward = trainer.env.reward_fn(torch.zeros(2, 4), error)
+    # r = 1/(1 + s‖δx‖²) with s = 2: 1/(1 + 0.5) and 1/(1 + 6).
+    torch.testing.assert_close(reward, torch.tensor([1 / 1.5, 1 / 7.0]))
+    trainer.close()

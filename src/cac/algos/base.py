@@ -108,6 +108,10 @@ class RolloutAlgorithm(Algorithm):
     def update(self, rollout: Rollout) -> dict[str, float]:
         """One update on ``rollout``; returns the figures logged in ``metrics.csv``."""
 
+    def summary(self) -> dict[str, Any]:
+        """Figures of the whole run for ``summary.json`` (CAC: CMG steps and samples)."""
+        return {}
+
     @abstractmethod
     def state_dict(self) -> dict[str, Any]:
         """Everything to resume exactly: networks and optimisers, under top-level keys of the

@@ -62,6 +62,7 @@ class C3MAlgorithm(RolloutAlgorithm):
                 self.system.state_error(x, x_ref),
                 c.ccm,
                 generator=generator,
+                driftless=self.system.spec.driftless,
             )
             if not torch.isfinite(loss.total):
                 raise RuntimeError("the C3M loss became non-finite; lower c3m.lr")

@@ -35,6 +35,10 @@ class CACAlgorithm(PPOAlgorithm):
         super().__init__(config, system, generators)
         self.cmg = MetricGenerator.for_system(system)
         self.cmg_optimiser = torch.optim.Adam(self.cmg.parameters(), lr=config.cac.cmg_lr)
+        self.cmg_steps = 0
+        """CMG gradient steps so far."""
+        self.cmg_samples = 0
+        """States those steps saw, counted with repetition."""
 
     def reward(self) -> RewardFn:
         return MetricReward(self.cmg.M)
@@ -45,6 +49,7 @@ class CACAlgorithm(PPOAlgorithm):
             return rollout, {}
         steps = c.cmg_steps + (c.cmg_warmup_steps if iteration == 0 else 0)
         parts = self._cmg_phase(rollout, steps)
+        parts.update(self.summary())
         return self._relabel(rollout), parts
 
     def _cmg_phase(self, rollout: Rollout, steps: int) -> dict[str, float]:
@@ -69,6 +74,7 @@ class CACAlgorithm(PPOAlgorithm):
                 entropy=self.cmg.entropy(x) if c.cmg_entropy else None,
                 M_reward=M_reward,
                 generator=generator,
+                driftless=self.system.spec.driftless,
             )
             if not torch.isfinite(loss.total):
                 raise RuntimeError("the CMG loss became non-finite; lower cac.cmg_lr")
@@ -76,6 +82,8 @@ class CACAlgorithm(PPOAlgorithm):
             loss.total.backward()
             torch.nn.utils.clip_grad_norm_(self.cmg.parameters(), 10.0)
             self.cmg_optimiser.step()
+            self.cmg_steps += 1
+            self.cmg_samples += x.shape[0]
             parts = {f"cmg_{k}": float(v.detach()) for k, v in loss.parts.items()}
             parts["cmg_loss"] = float(loss.total.detach())
         return parts
@@ -88,17 +96,23 @@ class CACAlgorithm(PPOAlgorithm):
             rewards = metric_reward_from(error, self.cmg.M(final.x))
         return rollout._replace(rewards=rewards.reshape(rollout.rewards.shape))
 
+    def summary(self) -> dict[str, Any]:
+        return {"cmg_steps": self.cmg_steps, "cmg_samples": self.cmg_samples}
+
     def state_dict(self) -> dict[str, Any]:
         return {
             **super().state_dict(),
             "cmg": self.cmg.state_dict(),
             "cmg_optimiser": self.cmg_optimiser.state_dict(),
+            "cmg_counts": self.summary(),
         }
 
     def load_state_dict(self, payload: dict[str, Any]) -> None:
         super().load_state_dict(payload)
         self.cmg.load_state_dict(payload["cmg"])
         self.cmg_optimiser.load_state_dict(payload["cmg_optimiser"])
+        counts = payload["cmg_counts"]
+        self.cmg_steps, self.cmg_samples = int(counts["cmg_steps"]), int(counts["cmg_samples"])
 
     def save_best(self, run: RunPaths, extra: dict[str, Any]) -> None:
         super().save_best(run, extra)

@@ -35,6 +35,9 @@ class CACConfig:
     """Extra CMG gradient steps in the first phase, before the first policy update."""
     cmg_entropy: bool = True
     """The reward-conditioned CMG entropy term; False is the paper's ablation."""
+    metric_scale: float = 5.0
+    """s: the metric of ``cac-fixed-metric`` is M = s·I, of trace n·s, the trace SPEC §13.1
+    normalises the CMG metric to (s = 5 was good on the Car)."""
 
     def __post_init__(self) -> None:
         if not self.cmg_lr > 0:
@@ -42,6 +45,8 @@ class CACConfig:
         for name in ("cmg_batch", "ppo_updates_per_cmg", "cmg_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"cac.{name} must be at least 1, got {getattr(self, name)}")
+        if not self.metric_scale > 0:
+            raise ValueError(f"cac.metric_scale must be positive, got {self.metric_scale}")
         if self.cmg_warmup_steps < 0:
             raise ValueError(f"cac.cmg_warmup_steps must be >= 0, got {self.cmg_warmup_steps}")
 

@@ -399,6 +399,7 @@ class Trainer:
             env_steps_per_s=self.state.env_steps / max(self.state.wall_seconds, 1e-9),
             best_iteration=self.state.best_iteration,
             validation_mauc=self.state.best_mauc,
+            **self.algorithm.summary(),
         )
         write_json(self.run.summary, summary)
         return summary

@@ -1,6 +1,7 @@
 """Named methods: an algorithm plus config overrides (what sweeps and reports call a method).
 
-``cac-no-entropy`` is the paper's ablation, CAC without the CMG entropy term.
+``cac-no-entropy`` is the paper's ablation, CAC without the CMG entropy term;
+``cac-fixed-metric`` (SPEC §13.2) has CAC's reward with a constant metric and no CMG.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from cac.algos.config import TrainConfig, to_dict
 METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     "cac": ("cac", {}),
     "cac-no-entropy": ("cac", {"cac.cmg_entropy": False}),
+    "cac-fixed-metric": ("cac-fixed-metric", {}),
     "ppo": ("ppo", {}),
     "c3m": ("c3m", {}),
     "lqr": ("lqr", {}),

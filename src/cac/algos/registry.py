@@ -37,6 +37,7 @@ def algorithm_class(name: str) -> type[Algorithm]:
 def _register_builtins() -> None:
     from cac.algos.c3m import C3MAlgorithm
     from cac.algos.cac import CACAlgorithm
+    from cac.algos.fixed_metric import FixedMetricAlgorithm
     from cac.algos.lqr import LQRAlgorithm, SDLQRAlgorithm
     from cac.algos.ppo import PPOAlgorithm
 
@@ -45,6 +46,7 @@ def _register_builtins() -> None:
     register_algorithm("c3m", C3MAlgorithm)
     register_algorithm("lqr", LQRAlgorithm)
     register_algorithm("sd-lqr", SDLQRAlgorithm)
+    register_algorithm("cac-fixed-metric", FixedMetricAlgorithm)
 
 
 _register_builtins()

@@ -12,7 +12,8 @@ from cac.certificates.ccm import ClosedLoop, Residuals, ccm_residuals
 from cac.certificates.metric import MetricFn
 from cac.sim.rewards import metric_reward_from
 
-PDForm = Literal["random", "eigen"]
+PDForm = Literal["random", "eigen", "max", "c3m"]
+PD_FORMS = ("random", "eigen", "max", "c3m")
 
 
 @dataclass(frozen=True)
@@ -26,9 +27,14 @@ class CCMLossConfig:
     w_ub: float = 10.0
     """Soft upper bound W ≼ w_ub·I, through L_PD(w_ub·I − W)."""
     pd_form: PDForm = "random"
-    """L_PD as the paper's random directions z ~ U(−1, 1)ⁿ, or a penalty on negative eigenvalues."""
+    """L_PD of A ≽ 0: ``random`` (the paper: mean over z ~ U(−1, 1)ᵏ of relu(−zᵀAz)),
+    ``eigen`` (Σᵢ relu(−λᵢ(A))), ``max`` (relu(−λ_min(A)): the largest violation), or ``c3m``
+    (unit directions, mean of relu(−zᵀAz) over the violating ones only)."""
     pd_directions: int = 8
-    """Directions z per state for the random form."""
+    """Directions z per state for the ``random`` and ``c3m`` forms."""
+    w2_squared: bool = False
+    """Σⱼ‖C_W2ʲ‖²_F (as C3M) instead of the paper's Σⱼ‖C_W2ʲ‖_F, whose gradient does not
+    shrink as C_W2 → 0 and dominates the other terms (SPEC §13.1)."""
     beta_M: float = 1e-2
     """β_M of the reward-conditioned entropy weight α(r) = β_M·e^{−r}."""
 
@@ -40,8 +46,8 @@ class CCMLossConfig:
                 raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
         if not self.w_ub > 0:
             raise ValueError(f"w_ub must be positive, got {self.w_ub}")
-        if self.pd_form not in ("random", "eigen"):
-            raise ValueError(f"pd_form must be 'random' or 'eigen', got {self.pd_form!r}")
+        if self.pd_form not in PD_FORMS:
+            raise ValueError(f"pd_form must be one of {', '.join(PD_FORMS)}, got {self.pd_form!r}")
         if self.pd_directions < 1:
             raise ValueError(f"pd_directions must be at least 1, got {self.pd_directions}")
 
@@ -54,13 +60,25 @@ def l_pd(
 ) -> Tensor:
     """Penalty on A: (N, k, k) failing to be positive semi-definite → (N,).
 
-    Random form (paper): mean over z ~ U(−1, 1)ᵏ of relu(−zᵀAz). Eigen form: Σ relu(−λᵢ(A)).
+    ``random`` (paper): mean over z ~ U(−1, 1)ᵏ of relu(−zᵀAz). ``eigen``: Σᵢ relu(−λᵢ(A)).
+    ``max``: relu(−λ_min(A)). ``c3m``: z uniform on the unit sphere, mean of relu(−zᵀAz) over
+    the directions where it is positive (zero where none is), so that a violation confined to a
+    few directions is not averaged away.
     """
-    if form == "eigen":
-        return torch.relu(-torch.linalg.eigvalsh(0.5 * (A + A.transpose(-1, -2)))).sum(-1)
-    z = 2 * torch.rand(A.shape[0], directions, A.shape[-1], generator=generator, dtype=A.dtype) - 1
-    quad = torch.einsum("nki,nij,nkj->nk", z, A, z)
-    return torch.relu(-quad).mean(-1)
+    if form in ("eigen", "max"):
+        eig = torch.linalg.eigvalsh(0.5 * (A + A.transpose(-1, -2)))
+        return torch.relu(-eig).sum(-1) if form == "eigen" else torch.relu(-eig[..., 0])
+    shape = (A.shape[0], directions, A.shape[-1])
+    if form == "c3m":
+        z = torch.randn(shape, generator=generator, dtype=A.dtype)
+        z = z / z.norm(dim=-1, keepdim=True)
+    else:
+        z = 2 * torch.rand(shape, generator=generator, dtype=A.dtype) - 1
+    violation = torch.relu(-torch.einsum("nki,nij,nkj->nk", z, A, z))
+    if form == "random":
+        return violation.mean(-1)
+    count = (violation > 0).sum(-1)
+    return violation.sum(-1) / count.clamp_min(1)
 
 
 class CCMLoss(NamedTuple):
@@ -80,11 +98,14 @@ def ccm_loss(
     entropy: Tensor | None = None,
     M_reward: Tensor | None = None,
     generator: torch.Generator | None = None,
+    driftless: bool = False,
 ) -> CCMLoss:
     """Eq. (9): L_PD(−C_M) + L_PD(−C_W1) + Σⱼ‖C_W2ʲ‖_F + L_PD(w_ub·I − W) − α(r)·H.
 
     x, error δx = x − x*: (N, n). ``entropy`` H: (N,) of the CMG at x (None: no entropy term,
     as for C3M); ``M_reward``: (N, n, n) the frozen metric of the CAC reward r in α(r).
+    ``driftless`` (f ≡ 0, :attr:`~cac.systems.base.SystemSpec.driftless`) drops the C_W1 and
+    C_W2 terms: C_W1 = 2λ·B⊥ᵀWB⊥ ≻ 0 for every W there, so they cannot be met.
     """
     res = ccm_residuals(W_fn, loop, x, config.lam)
     n, k = res.C_M.shape[-1], res.C_W1.shape[-1]
@@ -94,12 +115,15 @@ def ccm_loss(
     def pd(A: Tensor) -> Tensor:
         return l_pd(A, config.pd_form, config.pd_directions, generator)
 
-    pd_M = pd(-res.C_M - config.margin * eye_n)
-    pd_W1 = pd(-res.C_W1 - config.margin * eye_k)
-    w2 = torch.linalg.matrix_norm(res.C_W2).sum(-1)
-    upper = pd(config.w_ub * eye_n - res.W)
-    total = pd_M + pd_W1 + w2 + upper
-    parts = {"pd_M": pd_M, "pd_W1": pd_W1, "w2": w2, "upper_bound": upper}
+    # The terms are drawn and summed in Eq. (9)'s order, so the random directions and the
+    # floating-point sums of a run do not depend on which terms are switched off.
+    parts = {"pd_M": pd(-res.C_M - config.margin * eye_n)}
+    if not driftless:
+        norms = torch.linalg.matrix_norm(res.C_W2)
+        parts["pd_W1"] = pd(-res.C_W1 - config.margin * eye_k)
+        parts["w2"] = (norms.square() if config.w2_squared else norms).sum(-1)
+    parts["upper_bound"] = pd(config.w_ub * eye_n - res.W)
+    total = sum(parts.values(), torch.zeros(()))
     if entropy is not None:
         if M_reward is None:
             raise ValueError("the entropy term needs M_reward for α(r)")

@@ -11,7 +11,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from cac.certificates.ccm import FeedbackFn, ccm_residuals, closed_loop
+from cac.certificates.ccm import ClosedLoop, FeedbackFn, ccm_residuals, closed_loop
 from cac.certificates.metric import MetricGenerator
 from cac.sim.references import uniform
 from cac.sim.tracking import Observation
@@ -35,6 +35,18 @@ def _quantiles(values: Tensor) -> dict[str, float]:
     return {"median": float(q[0]), "p95": float(q[1])}
 
 
+def conditions(system: ControlAffineSystem) -> tuple[str, ...]:
+    """The CCM conditions that apply to ``system``: C_M alone where it is driftless."""
+    return ("C_M",) if system.spec.driftless else ("C_M", "C_W1", "C_W2")
+
+
+def closed_loop_rate(loop: ClosedLoop) -> Tensor:
+    """max Re λ(A + BK): (N,), the local rate of the closed loop's Jacobian; the loop contracts
+    at rate λ in the Euclidean metric of its eigenbasis only where this is below −λ."""
+    eig = torch.linalg.eigvals(loop.A + loop.B @ loop.K)
+    return eig.real.max(dim=-1).values
+
+
 def condition_stats(
     model: ControlAffineSystem,
     cmg: MetricGenerator,
@@ -42,22 +54,30 @@ def condition_stats(
     policy: FeedbackFn | None,
     lam: float,
 ) -> dict[str, Any]:
-    """Fractions of states where C_M ≺ 0 and C_W1 ≺ 0 hold, their largest eigenvalues and ‖C_W2‖."""
+    """Fractions of states where C_M ≺ 0 (at λ and at λ/10) and C_W1 ≺ 0 hold, their largest
+    eigenvalues, ‖C_W2‖, and how often the closed loop's Jacobian A + BK has all eigenvalues'
+    real parts below −λ. ``conditions`` names those that apply (C_M alone without drift)."""
     x, x_ref, u_ref, t = (field.float() for field in states)
     loop = closed_loop(model, x, x_ref, u_ref, policy, t).detached()
     with torch.no_grad():
         res = ccm_residuals(cmg.W, loop, x, lam)
+        slow = ccm_residuals(cmg.W, loop, x, lam / 10)
 
     def largest(C: Tensor) -> Tensor:
         return torch.linalg.eigvalsh(0.5 * (C + C.transpose(-1, -2)))[..., -1]
 
     top_M, top_W1 = largest(res.C_M), largest(res.C_W1)
     w2 = torch.linalg.matrix_norm(res.C_W2).sum(-1)
+    rate = closed_loop_rate(loop)
     return {
         "states": int(x.shape[0]),
+        "conditions": list(conditions(model)),
         "C_M_negative_fraction": float((top_M < 0).float().mean()),
+        "C_M_negative_fraction_lam_over_10": float((largest(slow.C_M) < 0).float().mean()),
         "C_W1_negative_fraction": float((top_W1 < 0).float().mean()),
         "C_M_max_eig": _quantiles(top_M),
         "C_W1_max_eig": _quantiles(top_W1),
         "C_W2_fro": _quantiles(w2),
+        "closed_loop_contracting_fraction": float((rate < -lam).float().mean()),
+        "closed_loop_max_real_eig": _quantiles(rate),
     }

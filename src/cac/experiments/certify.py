@@ -12,7 +12,7 @@ from typing import Any
 import torch
 
 from cac.certificates.metric import MetricGenerator
-from cac.certificates.statistics import condition_stats, uniform_states
+from cac.certificates.statistics import condition_stats, conditions, uniform_states
 from cac.eval.banks import make_bank
 from cac.eval.controllers import OpenLoop
 from cac.eval.harness import rollout
@@ -63,6 +63,8 @@ def certify(
         "system": true.name,
         "lam": lam,
         "controller": "open loop (δu = 0)" if policy is None else "policy mean",
+        "driftless": true.spec.driftless,
+        "conditions": list(conditions(true)),
     }
     for set_name, states in sets.items():
         report[set_name] = {
@@ -77,16 +79,30 @@ def format_report(report: dict[str, Any]) -> str:
     lines = [
         f"CCM certificate: {report['system']}, λ = {report['lam']}, controller: "
         f"{report['controller']}",
-        f"{'states':<11}{'model':<9}{'C_M≺0':>7}{'C_W1≺0':>8}"
-        f"{'λmax C_M med/p95':>22}{'λmax C_W1 med/p95':>22}{'‖C_W2‖ med/p95':>20}",
+        f"conditions: {', '.join(report['conditions'])}",
     ]
+    if report["driftless"]:
+        lines.append(
+            "  (driftless, f ≡ 0: C_W1 = 2λ·B⊥ᵀWB⊥ ≻ 0 for every W, so Eq. 4 cannot hold and "
+            "C_W1, C_W2 are shown for reference only)"
+        )
+    lines.append(
+        f"{'states':<11}{'model':<9}{'C_M≺0':>7}{'@λ/10':>7}{'loop<−λ':>8}{'C_W1≺0':>8}"
+        f"{'λmax C_M med/p95':>22}{'λmax C_W1 med/p95':>22}{'‖C_W2‖ med/p95':>20}"
+    )
     for set_name in ("uniform", "trajectory"):
         for model_name, s in report[set_name].items():
             m, w1, w2 = s["C_M_max_eig"], s["C_W1_max_eig"], s["C_W2_fro"]
             lines.append(
                 f"{set_name:<11}{model_name:<9}{s['C_M_negative_fraction']:>7.1%}"
+                f"{s['C_M_negative_fraction_lam_over_10']:>7.1%}"
+                f"{s['closed_loop_contracting_fraction']:>8.1%}"
                 f"{s['C_W1_negative_fraction']:>8.1%}"
                 f"{m['median']:>11.3g}/{m['p95']:<10.3g}{w1['median']:>11.3g}/{w1['p95']:<10.3g}"
                 f"{w2['median']:>9.3g}/{w2['p95']:<10.3g}"
             )
+    lines.append(
+        "C_M≺0 at λ and at λ/10; loop<−λ: states where every eigenvalue of the closed loop's "
+        "Jacobian A + BK has real part below −λ"
+    )
     return "\n".join(lines)

@@ -55,6 +55,10 @@ class SystemSpec:
     """Number of sinusoids fᵢ = 1 … ref_frequencies in a reference control."""
     ref_clip: float = 0.75
     """Reference controls are clipped to ``ref_clip`` · U (paper §B.2)."""
+    driftless: bool = False
+    """f ≡ 0 by the robot's structure (a kinematic model such as the TurtleBot's). Then
+    C_W1 = 2λ·B⊥ᵀWB⊥ ≻ 0 for every W, so Eq. (4) cannot hold: the CCM loss and the certificate
+    use C_M alone (SPEC §13.1). A learned model keeps the flag of the robot it models."""
 
     def __post_init__(self) -> None:
         n, m = len(self.state_names), len(self.control_names)

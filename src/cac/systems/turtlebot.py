@@ -38,6 +38,7 @@ TURTLEBOT_SPEC = SystemSpec(
     u_base=(0.11, 0.0),
     ref_scale=(0.04, 0.5),
     ref_column=(0, 1),
+    driftless=True,
 )
 
 

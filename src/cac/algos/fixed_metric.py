@@ -1,0 +1,26 @@
+"""``cac-fixed-metric`` (SPEC §13.2): CAC's reward with a constant metric and no CMG.
+
+r = 1/(1 + δxᵀ(s·I)δx) with s = ``cac.metric_scale``. It has the shape of CAC's reward but no
+contraction metric behind it, so CAC beating it is what a learned metric adds; it fits no
+dynamics model, so its whole budget goes to rollouts, as for PPO.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from cac.algos.ppo import PPOAlgorithm
+from cac.sim.rewards import MetricReward, RewardFn
+
+
+class FixedMetricAlgorithm(PPOAlgorithm):
+    """PPO on the metric reward of Eq. (10) with M = s·I."""
+
+    def reward(self) -> RewardFn:
+        scale, n = self.config.cac.metric_scale, self.system.n
+
+        def constant(x: Tensor) -> Tensor:
+            return (scale * torch.eye(n, dtype=x.dtype)).expand(x.shape[0], n, n)
+
+        return MetricReward(constant)

@@ -41,9 +41,9 @@ def test_simulate_writes_tables_plot_and_json(tmp_path, capsys):
     assert main([*args, "--json"]) == 0
     summary = _json(capsys)
     assert summary["mauc_mean"] > 0 and summary["mauc_ci95"] > 0
-    assert summary["episodes"] == 100 and summary["inference_ms"] > 0
+    assert summary["episodes"] == 1000 and summary["inference_ms"] > 0
     episodes = pd.read_csv(out / "episodes.csv")
-    assert len(episodes) == 100
+    assert len(episodes) == 1000
     assert episodes["mauc"].mean() == pytest.approx(summary["mauc_mean"])
     assert (out / "steps.csv").stat().st_size > 0
     assert (out / "tracking.png").read_bytes()[:4] == b"\x89PNG"

@@ -16,9 +16,14 @@ def test_banks_are_fixed_and_disjoint_from_run_seeds():
     assert torch.equal(a.references.x, b.references.x) and torch.equal(a.x_err, b.x_err)
     v = make_bank(car, "validation")
     assert not torch.equal(a.references.x, v.references.x)
-    assert a.episodes == 100 and a.references.size == 10
-    seeds = {bank_seed(s, split) for s in available_systems() for split in ("test", "validation")}
-    assert len(seeds) == 10 and min(seeds) > MAX_SEED
+    # SPEC §13.3: test 100 × 10, validation 20 × 5, the paper's 10 × 10 kept as its own bank.
+    assert a.episodes == 1000 and a.references.size == 100
+    assert v.episodes == 100 and v.references.size == 20
+    paper = make_bank(car, "paper")
+    assert paper.episodes == 100 and paper.references.size == 10
+    splits = ("test", "validation", "paper")
+    seeds = {bank_seed(s, split) for s in available_systems() for split in splits}
+    assert len(seeds) == 3 * len(available_systems()) and min(seeds) > MAX_SEED
     with pytest.raises(ValueError, match="unknown bank 'train'"):
         bank_seed("car", "train")
 
@@ -75,3 +80,43 @@ def test_inference_time_is_positive_and_uses_one_state():
     obs = Observation(torch.zeros(5, 4), torch.zeros(5, 4), torch.zeros(5, 2), torch.zeros(5, 1))
     ms = inference_time_ms(controller, obs, warmup=2, repeats=5)
     assert ms > 0 and set(seen) == {1} and torch.get_num_threads() >= 1
+
+
+def test_clustered_interval_equals_the_interval_over_reference_means():
+    from cac.eval.metrics import clustered_mean_ci95, mean_ci95
+
+    # Two references, three episodes each: means 2 and 5, s = √4.5, half-width 1.96·s/√2.
+    values = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+    mean, half = clustered_mean_ci95(values, [0, 0, 0, 1, 1, 1])
+    assert mean == pytest.approx(3.5)
+    assert half == pytest.approx(1.96 * 4.5**0.5 / 2**0.5)
+    # Episodes of one reference move together, so the clustered interval is the wider one here.
+    assert half > mean_ci95(values)[1]
+    assert clustered_mean_ci95([1.0, 2.0], [7, 7]) == (1.5, None)
+
+
+def test_evaluation_interval_is_clustered_by_reference(system):
+    from cac.eval.metrics import clustered_mean_ci95
+
+    bank = make_bank(system, "test", references=4, errors=3)
+    result = evaluate(system, OpenLoop(system.m), bank)
+    ep = result.episodes
+    assert result.mauc_ci95 == clustered_mean_ci95(ep["mauc"].tolist(), ep["reference"].tolist())[1]
+
+
+def test_turtlebot_patterns_bank_mixes_the_six_patterns():
+    from cac.sim.references import TURTLEBOT_PATTERNS
+
+    turtlebot = make_system("turtlebot")
+    bank = make_bank(turtlebot, "patterns")
+    assert len(TURTLEBOT_PATTERNS) == 6 and bank.episodes == 300
+    clip = turtlebot.spec.ref_clip
+    u = bank.references.u
+    assert bool(
+        (u >= clip * turtlebot.u_min - 1e-6).all() and (u <= clip * turtlebot.u_max + 1e-6).all()
+    )
+    # Straight references have ω ≡ 0, the others do not: both kinds are in the bank.
+    turning = u[..., 1].abs().amax(dim=1) > 0
+    assert bool(turning.any()) and bool((~turning).any())
+    with pytest.raises(ValueError, match="turtlebot only"):
+        make_bank(make_system("car"), "patterns")

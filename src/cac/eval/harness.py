@@ -12,7 +12,7 @@ from tqdm.auto import tqdm
 
 from cac.eval.banks import EvalBank
 from cac.eval.controllers import Controller
-from cac.eval.metrics import mauc, mean_ci95, normalised_error
+from cac.eval.metrics import clustered_mean_ci95, mauc, mean_ci95, normalised_error
 from cac.io import atomic_write
 from cac.sim.tracking import Observation, TrackingEnv
 from cac.systems.base import ControlAffineSystem
@@ -105,7 +105,9 @@ class Evaluation:
 
     @property
     def mauc_ci95(self) -> float | None:
-        return mean_ci95(self.episodes["mauc"].to_numpy())[1]
+        """Half-width of the 95% interval, clustered by reference (SPEC §13.3)."""
+        scores, refs = self.episodes["mauc"].tolist(), self.episodes["reference"].tolist()
+        return clustered_mean_ci95(scores, refs)[1]
 
 
 def evaluate(
@@ -133,12 +135,20 @@ def evaluate(
     return Evaluation(episodes, _step_table(system, r, norm_err), r)
 
 
+STEP_TABLE_REFERENCES = 10
+"""``steps.csv`` holds the episodes of the first 10 references of a bank: every step of the
+1000-episode test bank would be tens of MB a run, and the figures need only these."""
+
+
 def save_evaluation(out: str | Path, result: Evaluation) -> Path:
-    """Write ``episodes.csv`` and ``steps.csv`` of ``result`` to ``out`` atomically."""
+    """Write ``episodes.csv`` (every episode) and ``steps.csv`` (every step of the episodes of
+    the first :data:`STEP_TABLE_REFERENCES` references) of ``result`` to ``out`` atomically."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    shown = result.episodes["episode"][result.episodes["reference"] < STEP_TABLE_REFERENCES]
+    steps = result.steps[result.steps["episode"].isin(shown)]
     atomic_write(out / "episodes.csv", lambda p: result.episodes.to_csv(p, index=False))
-    atomic_write(out / "steps.csv", lambda p: result.steps.to_csv(p, index=False))
+    atomic_write(out / "steps.csv", lambda p: steps.to_csv(p, index=False))
     return out
 
 

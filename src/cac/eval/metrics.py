@@ -48,3 +48,28 @@ def mean_ci95(values: Tensor | list[float]) -> tuple[float, float | None]:
     if v.numel() < 2:
         return mean, None
     return mean, 1.96 * float(v.std(unbiased=True)) / math.sqrt(v.numel())
+
+
+def clustered_mean_ci95(
+    values: Tensor | list[float], clusters: Tensor | list[int]
+) -> tuple[float, float | None]:
+    """Mean of ``values`` and the half-width of its 95% interval clustered by ``clusters``.
+
+    Episodes of one reference are not independent draws (they share the reference), so the
+    interval is 1.96·s/√R over the R per-cluster means (equal cluster sizes, as in every bank);
+    None for fewer than two clusters. The mean is the plain mean of ``values``.
+    """
+    v = torch.as_tensor(values, dtype=torch.float64).flatten()
+    c = torch.as_tensor(clusters).flatten()
+    if v.shape != c.shape:
+        raise ValueError(f"values {tuple(v.shape)} and clusters {tuple(c.shape)} differ in shape")
+    mean, _ = mean_ci95(v)
+    labels, index = torch.unique(c, return_inverse=True)
+    if labels.numel() < 2:
+        return mean, None
+    sums = torch.zeros(labels.numel(), dtype=torch.float64).index_add_(0, index, v)
+    counts = torch.zeros(labels.numel(), dtype=torch.float64).index_add_(
+        0, index, torch.ones_like(v)
+    )
+    _, half = mean_ci95(sums / counts)
+    return mean, half

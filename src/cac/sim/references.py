@@ -124,13 +124,17 @@ def _turtlebot_patterns(t: Tensor) -> dict[str, tuple[Tensor, Tensor]]:
         "sine": (torch.full_like(t, 0.15), 0.4 * s),
         "sine-speed": (0.1 + 0.05 * torch.sin(0.3 * t), 0.4 * s),
         "square": (torch.full_like(t, 0.15), 0.4 * torch.sign(s)),
+        "spiral-out": (0.1 + 0.01 * t, 0.5 / (1 + t)),
+        "spiral-in": (torch.clamp(0.15 - 0.01 * t, min=0.05), 0.1 + 0.05 * t),
         "straight": (torch.full_like(t, 0.1), torch.zeros_like(t)),
     }
 
 
-TURTLEBOT_PATTERNS = ("sine", "sine-speed", "square", "straight")
-"""Hand-made (v, ω) patterns of the real-robot runs: v = 0.15, ω = 0.4 sin 0.5t; v = 0.1 +
-0.05 sin 0.3t, ω = 0.4 sin 0.5t; v = 0.15, ω = 0.4 sign(sin 0.5t); v = 0.1, ω = 0."""
+TURTLEBOT_PATTERNS = ("sine", "sine-speed", "square", "spiral-out", "spiral-in", "straight")
+"""Hand-made (v, ω) patterns of the authors' real-robot code, t in seconds (SPEC §13.3):
+v = 0.15, ω = 0.4 sin 0.5t; v = 0.1 + 0.05 sin 0.3t, ω = 0.4 sin 0.5t; v = 0.15,
+ω = 0.4 sign(sin 0.5t); spiral out v = 0.1 + 0.01t, ω = 0.5/(1 + t); spiral in
+v = max(0.05, 0.15 − 0.01t), ω = 0.1 + 0.05t; straight v = 0.1, ω = 0. Clipped to 0.75·U."""
 
 
 def pattern_references(
@@ -143,7 +147,31 @@ def pattern_references(
         raise ValueError(
             f"unknown pattern {pattern!r}; choose one of: {', '.join(TURTLEBOT_PATTERNS)}"
         )
+    index = torch.full((count,), TURTLEBOT_PATTERNS.index(pattern), dtype=torch.long)
+    return _pattern_rollouts(system, index, generator)
+
+
+def mixed_pattern_references(
+    system: ControlAffineSystem, count: int, generator: torch.Generator
+) -> ReferenceBank:
+    """``count`` TurtleBot3 references, each following a pattern drawn uniformly from
+    :data:`TURTLEBOT_PATTERNS`, from x*₀ ~ U(X₀) (the ``patterns`` bank of SPEC §13.3)."""
+    if system.name != "turtlebot":
+        raise ValueError(f"hand-made patterns exist for the turtlebot only, not {system.name}")
+    index = torch.randint(len(TURTLEBOT_PATTERNS), (count,), generator=generator)
+    return _pattern_rollouts(system, index, generator)
+
+
+def _pattern_rollouts(
+    system: ControlAffineSystem, index: Tensor, generator: torch.Generator
+) -> ReferenceBank:
+    """References whose controls follow pattern ``index[r]``: (R,) long."""
     t = torch.arange(system.spec.steps, dtype=torch.float32) * system.dt
-    v, omega = _turtlebot_patterns(t)[pattern]
-    u = torch.stack((v, omega), dim=-1).expand(count, -1, -1)
-    return rollout_references(system, uniform(system.x0_min, system.x0_max, count, generator), u)
+    patterns = _turtlebot_patterns(t)
+    table = torch.stack(
+        [torch.stack(patterns[name], dim=-1) for name in TURTLEBOT_PATTERNS]
+    )  # (P, L, m)
+    clip = system.spec.ref_clip
+    u = torch.clamp(table[index], clip * system.u_min, clip * system.u_max)
+    x0 = uniform(system.x0_min, system.x0_max, index.shape[0], generator)
+    return rollout_references(system, x0, u)

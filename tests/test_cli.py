@@ -126,3 +126,136 @@ def test_certify_report_with_and_without_policy(tmp_path, capsys):
     save_metric(tmp_path / "pvtol.pt", MetricGenerator.for_system(make_system("pvtol")))
     assert main(["certify", "--dynamics", str(dyn), "--metric", str(tmp_path / "pvtol.pt")]) == 2
     assert "the dynamics are for car, the metric for pvtol" in capsys.readouterr().err
+
+
+def _subparsers(parser):
+    """Every (command, parser) under ``parser``, its own included."""
+    import argparse
+
+    found = [("cac", parser)]
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                found += [(f"cac {name}", sub)]
+    return found
+
+
+def test_every_option_of_every_command_has_help():
+    import argparse
+
+    from cac.cli import build_parser
+
+    parser = build_parser()
+    missing = []
+    for command, p in _subparsers(parser):
+        for action in p._actions:
+            if isinstance(action, argparse._HelpAction):
+                continue
+            if isinstance(action, argparse._SubParsersAction):
+                helped = {a.dest for a in action._choices_actions if a.help}
+                missing += [f"cac {name}" for name in action.choices if name not in helped]
+                continue
+            if not action.help or action.help == argparse.SUPPRESS:
+                missing.append(f"{command} {'/'.join(action.option_strings) or action.dest}")
+        p.format_help()  # every help text formats (a stray % would raise here)
+    assert not missing, f"options without help: {missing}"
+
+
+def test_open_ended_options_list_their_choices():
+    from cac.algos.methods import METHODS
+    from cac.cli import build_parser
+    from cac.systems import available_systems
+
+    for command, p in _subparsers(build_parser()):
+        for action in p._actions:
+            if {"--system", "--systems"} & set(action.option_strings):
+                assert "module:Class" in action.help, command
+                assert all(name in action.help for name in available_systems()), command
+            if "--algos" in action.option_strings:
+                assert all(name in action.help for name in METHODS)
+
+
+def test_help_shows_examples_presets_and_every_algorithm(capsys):
+    from cac.algos.registry import algorithm_names
+
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = capsys.readouterr().out
+    examples = [line for line in text.splitlines() if line.startswith("  cac ")]
+    assert 5 <= len(examples) <= 8 and any("cac config" in line for line in examples)
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = capsys.readouterr().out
+    assert "train PPO or CAC" not in text and "any registered algorithm" in text
+    assert all(name in text for name in algorithm_names())
+    for preset in ("smoke:", "quick:", "paper:"):
+        assert preset in text
+    assert "15M steps" in text and "``" not in text
+
+
+def test_every_config_field_is_described():
+    from cac.algos.config import TrainConfig, describe_config, to_dict
+
+    def leaves(data, prefix=""):
+        for key, value in data.items():
+            if isinstance(value, dict):
+                yield from leaves(value, f"{prefix}{key}.")
+            else:
+                yield f"{prefix}{key}"
+
+    fields = describe_config(TrainConfig())
+    assert [f.key for f in fields] == list(leaves(to_dict(TrainConfig())))
+    undocumented = [f.key for f in fields if not f.description.strip()]
+    assert not undocumented, f"config fields without a docstring: {undocumented}"
+    by_key = {f.key: f for f in fields}
+    assert by_key["ppo.num_envs"].description == "Environments stepped together (N)."
+    assert by_key["ppo.actor_hidden"].type == "tuple[int, ...]"
+    assert by_key["cac.ccm.pd_form"].type == "random|eigen"
+    assert by_key["algo"].description == "A registered algorithm (cac.algos.registry)."
+
+
+def test_field_docs_reads_the_string_under_each_field():
+    from dataclasses import dataclass
+
+    from cac.algos.config import field_docs
+
+    @dataclass
+    class Toy:
+        a: int = 1
+        """First
+        field, ``a``."""
+        b: float = 2.0
+        c: str = "x"
+        """Third."""
+
+    assert field_docs(Toy) == {"a": "First field, a.", "c": "Third."}
+
+
+def test_config_prints_and_round_trips_the_resolved_config(capsys):
+    from cac.algos.config import TrainConfig, from_dict
+    from cac.algos.presets import NAMED, preset_config
+
+    base = ["config", "--system", "pvtol", "--algo", "ppo", "--preset", "smoke", "--seed", "3"]
+    assert main([*base, "--set", "ppo.gamma=0.9", "--json"]) == 0
+    data = _json(capsys)
+    expected = preset_config("ppo", "pvtol", "smoke", 3, **{"ppo.gamma": 0.9})
+    assert from_dict(TrainConfig, data["config"]) == expected
+    fields = {f["key"]: f for f in data["fields"]}
+    assert fields["ppo.gamma"]["value"] == 0.9 and fields["total_steps"]["value"] == 3000
+    assert fields["seed"]["value"] == 3 and fields["ppo.gamma"]["type"] == "float"
+
+    # Every printed value, given back through --set, resolves to the same config.
+    pairs = [f"{k}={json.dumps(f['value'])}" for k, f in fields.items() if k not in NAMED]
+    again = [*base, "--json"] + [arg for pair in pairs for arg in ("--set", pair)]
+    assert main(again) == 0
+    assert _json(capsys)["config"] == data["config"]
+
+    assert main(base) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("# pvtol / ppo, preset smoke, seed 3")
+    row = next(line for line in lines if line.startswith("ppo.num_envs "))
+    assert row.split()[1:3] == ["16", "int"] and row.endswith("Environments stepped together (N).")
+    assert len(lines) == 1 + len(fields)
+
+    assert main(["config", "--set", "ppo.bogus=1"]) == 2
+    assert "unknown config field ppo.bogus" in capsys.readouterr().err

@@ -217,6 +217,31 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_config(args: argparse.Namespace) -> int:
+    from cac.algos.config import describe_config, to_dict
+    from cac.algos.presets import preset_config
+
+    config = preset_config(
+        args.algo, args.system, args.preset, args.seed, **_parse_overrides(args.set)
+    )
+    fields = describe_config(config)
+    if args.json:
+        _print_json({"config": to_dict(config), "fields": [f._asdict() for f in fields]})
+        return 0
+    # Values are printed as JSON, the form --set KEY=VALUE reads back.
+    rows = [(f.key, json.dumps(f.value), f.type, f.description) for f in fields]
+    widths = [max(len(row[i]) for row in rows) for i in range(3)]
+    print(
+        f"# {config.system} / {config.algo}, preset {config.preset}, seed {config.seed}; "
+        "change a key with --set KEY=VALUE"
+    )
+    for key, value, kind, description in rows:
+        print(
+            f"{key:<{widths[0]}}  {value:<{widths[1]}}  {kind:<{widths[2]}}  {description}".rstrip()
+        )
+    return 0
+
+
 def _log(quiet: bool):
     def log(message: str) -> None:
         if not quiet:
@@ -392,40 +417,127 @@ def _seed(text: str) -> int:
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
+_EXAMPLES = """\
+examples:
+  cac systems                                              the robots, their states and constants
+  cac simulate --system car --out runs/car-open-loop       score the reference control alone
+  cac config --system car --algo cac --preset quick        every config key, its value and meaning
+  cac train --system car --algo cac --preset smoke --out runs/car-smoke
+  cac train --system pvtol --algo ppo --seed 1 --set ppo.num_envs=128 --out runs/pvtol-ppo
+  cac eval runs/car-smoke --bank validation
+  cac sweep --systems car,pvtol --algos cac,ppo --seeds 3 --preset quick --out sweeps/quick
+  cac report sweeps/quick --out report
+
+Each command has its own help: cac COMMAND --help.
+"""
+
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the line breaks of descriptions and epilogs; names each option's default.
+
+    Unlike ``ArgumentDefaultsHelpFormatter``, defaults that say nothing (None, False, an
+    empty list) are left out.
+    """
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        silent = (
+            default is None or default is False or default == [] or default is argparse.SUPPRESS
+        )
+        if action.option_strings and not silent and "%(default)" not in text:
+            text += " (default: %(default)s)"
+        return text
+
+
+class _Parser(argparse.ArgumentParser):
+    """A subcommand's parser, with the help layout of the ``cac`` parser."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
+def _system_choices() -> str:
+    from cac.systems import available_systems
+
+    return f"{', '.join(available_systems())}, or module:Class for your own"
+
+
+def _train_description() -> str:
+    from cac.algos import presets
+    from cac.algos.registry import algorithm_names
+
+    intro = (
+        f"Train any registered algorithm ({', '.join(algorithm_names())}) on a system into a\n"
+        "resumable run directory: config.json, metrics.csv, checkpoints, the best controller\n"
+        "and its test-bank evaluation. `cac config` prints every key that --set accepts."
+    )
+    return f"{intro}\n\n{(presets.__doc__ or '').replace('``', '').strip()}"
+
+
 def build_parser() -> argparse.ArgumentParser:
     from cac import __version__
+    from cac.algos.methods import METHODS
+    from cac.algos.presets import PRESETS
+    from cac.algos.registry import algorithm_names
+    from cac.experiments.sweep import BACKENDS
+    from cac.sim.references import TURTLEBOT_PATTERNS
 
-    parser = argparse.ArgumentParser(prog="cac", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="cac",
+        description="Contraction Actor-Critic: train, evaluate, sweep, certify and export "
+        "path-tracking controllers.",
+        epilog=_EXAMPLES,
+        formatter_class=_HelpFormatter,
+    )
     parser.add_argument("--version", action="version", version=f"cac {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(
+        dest="command", required=True, metavar="COMMAND", parser_class=_Parser
+    )
+
+    seed_help = "random seed, a non-negative integer"
+    set_help = (
+        "override a config field, e.g. --set ppo.num_envs=128 (repeatable; `cac config` "
+        "lists the keys)"
+    )
+    system_help = f"robot: {_system_choices()}"
+    patterns = ", ".join(TURTLEBOT_PATTERNS)
 
     p = sub.add_parser("systems", help="list the systems, their dimensions and physical constants")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_systems)
 
     p = sub.add_parser("simulate", help="run a controller on an evaluation bank")
-    p.add_argument("--system", required=True)
-    p.add_argument("--controller", default="open-loop")
-    p.add_argument("--bank", choices=SPLITS, default="test")
+    p.add_argument("--system", required=True, help=system_help)
+    p.add_argument(
+        "--controller", default="open-loop", help="controller to score: open-loop (δu = 0)"
+    )
+    p.add_argument("--bank", choices=SPLITS, default="test", help="evaluation bank")
     p.add_argument("--out", required=True, help="directory for the tables, plot and summary")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("bench-sim", help="measure simulated env-steps per second")
-    p.add_argument("--system", required=True)
-    p.add_argument("--envs", type=_positive_int, default=4096)
-    p.add_argument("--steps", type=_positive_int, default=500)
-    p.add_argument("--threads", type=_positive_int, default=1)
-    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--system", required=True, help=system_help)
+    p.add_argument("--envs", type=_positive_int, default=4096, help="environments stepped together")
+    p.add_argument("--steps", type=_positive_int, default=500, help="steps of every environment")
+    p.add_argument("--threads", type=_positive_int, default=1, help="torch intra-op threads")
+    p.add_argument("--seed", type=_seed, default=0, help=seed_help)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_bench_sim)
 
     p = sub.add_parser("fit-dynamics", help="learn f̂, B̂ from simulator transitions")
-    p.add_argument("--system", required=True)
+    p.add_argument("--system", required=True, help=system_help)
     p.add_argument("--out", required=True, help="directory for model.pt, config and metrics")
-    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--seed", type=_seed, default=0, help=seed_help)
     p.add_argument("--steps", type=_positive_int, default=4000, help="gradient steps")
-    p.add_argument("--transitions", type=_positive_int, default=200_000)
+    p.add_argument(
+        "--transitions",
+        type=_positive_int,
+        default=200_000,
+        help="training transitions (a tenth as many more are held out)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_fit_dynamics)
 
@@ -435,19 +547,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", help="policy checkpoint; without it δu = 0")
     p.add_argument("--lam", type=_positive_float, default=0.5, help="contraction rate λ > 0")
     p.add_argument("--samples", type=_positive_int, default=2048, help="states per set")
-    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--seed", type=_seed, default=0, help="random seed of the sampled states")
     p.add_argument("--out", help="also write the report as JSON to this file")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_certify)
 
-    from cac.algos.presets import PRESETS
-    from cac.algos.registry import algorithm_names
+    p = sub.add_parser(
+        "config",
+        help="print a run's resolved config: every key, its value, type and meaning",
+        description="Print the config that `cac train` runs with the same options (its "
+        "config.json):\nevery key as --set names it, its value, its type and what it means.",
+    )
+    p.add_argument("--system", default="car", help=system_help)
+    p.add_argument("--algo", choices=algorithm_names(), default="cac", help="algorithm")
+    p.add_argument("--preset", choices=PRESETS, default="quick", help="preset (see cac train -h)")
+    p.add_argument("--seed", type=_seed, default=0, help=seed_help)
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help=set_help,
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_config)
 
-    p = sub.add_parser("train", help="train PPO or CAC; resumable run directory")
-    p.add_argument("--system", required=True)
-    p.add_argument("--algo", choices=algorithm_names(), default="cac")
-    p.add_argument("--preset", choices=PRESETS, default="quick")
-    p.add_argument("--seed", type=_seed, default=0)
+    p = sub.add_parser(
+        "train",
+        help="train any registered algorithm; resumable run directory",
+        description=_train_description(),
+    )
+    p.add_argument("--system", required=True, help=system_help)
+    p.add_argument("--algo", choices=algorithm_names(), default="cac", help="algorithm")
+    p.add_argument("--preset", choices=PRESETS, default="quick", help="budget and batch shape")
+    p.add_argument("--seed", type=_seed, default=0, help=seed_help)
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     p.add_argument(
@@ -460,14 +593,14 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override a config field, e.g. --set ppo.num_envs=128 (repeatable)",
+        help=set_help,
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("eval", help="evaluate a run's best policy on a bank")
     p.add_argument("run", help="run directory written by cac train")
-    p.add_argument("--bank", choices=SPLITS, default="test")
+    p.add_argument("--bank", choices=SPLITS, default="test", help="evaluation bank")
     p.add_argument(
         "--perturb",
         metavar="SPEC",
@@ -476,22 +609,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_eval)
 
-    from cac.experiments.sweep import BACKENDS
-
     p = sub.add_parser("sweep", help="train every (system, method, seed); resumable")
-    p.add_argument("--systems", required=True, help="comma-separated, e.g. car,pvtol")
     p.add_argument(
-        "--algos",
+        "--systems",
         required=True,
-        help="comma-separated methods: cac, cac-no-entropy, ppo, c3m, lqr, sd-lqr",
+        help=f"comma-separated, e.g. car,pvtol; each one of: {_system_choices()}",
     )
+    p.add_argument("--algos", required=True, help=f"comma-separated methods: {', '.join(METHODS)}")
     p.add_argument("--seeds", type=_positive_int, default=10, help="seeds 0 … N−1")
-    p.add_argument("--preset", choices=PRESETS, default="quick")
+    p.add_argument("--preset", choices=PRESETS, default="quick", help="preset (see cac train -h)")
     p.add_argument("--out", required=True, help="sweep directory (runs/ and sweep.json)")
-    p.add_argument("--backend", choices=BACKENDS, default="local")
+    p.add_argument(
+        "--backend",
+        choices=BACKENDS,
+        default="local",
+        help="local: a process pool on this machine; ray: a Ray cluster",
+    )
     p.add_argument("--workers", type=_positive_int, default=2, help="parallel jobs")
     p.add_argument("--address", help="Ray cluster address (ray backend; default: a local Ray)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help=set_help,
+    )
     p.add_argument(
         "--force",
         action="store_true",
@@ -515,26 +657,28 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("export", help="export a run's controller as ONNX + metadata JSON")
     p.add_argument("run", help="run directory of a learned controller (cac, ppo, c3m)")
-    p.add_argument("--format", default="onnx", choices=["onnx"])
+    p.add_argument("--format", default="onnx", choices=["onnx"], help="model file format")
     p.add_argument("--out", required=True, help="the .onnx file (metadata goes to FILE.json)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("reference", help="write a reference trajectory (NPZ or CSV) to deploy")
-    p.add_argument("--system", required=True)
+    p.add_argument("--system", required=True, help=system_help)
     p.add_argument("--out", required=True, help=".npz, or any other name for CSV")
     p.add_argument("--bank", choices=SPLITS, default="test", help="take a bank reference")
     p.add_argument("--index", type=int, default=0, help="which reference of the bank")
-    p.add_argument("--pattern", help="TurtleBot hand-made pattern: sine, sine-speed, square, ...")
+    p.add_argument("--pattern", help=f"TurtleBot hand-made pattern instead: {patterns}")
     p.add_argument("--seed", type=_seed, default=0, help="start state of a pattern reference")
     p.set_defaults(func=cmd_reference)
 
     p = sub.add_parser("sim2real", help="TurtleBot3 sim-to-real protocol on drawn real robots")
     p.add_argument("runs", nargs="+", help="turtlebot run directories (e.g. cac, c3m, ppo)")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, help="directory for sim2real.csv, .md and .png")
     p.add_argument("--draws", type=_positive_int, default=10, help="real-robot draws")
-    p.add_argument("--pattern", default="sine", help="hand-made reference pattern")
-    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--pattern", default="sine", help=f"hand-made reference pattern: {patterns}")
+    p.add_argument(
+        "--seed", type=_seed, default=0, help="random seed of the drawn robots and the start"
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_sim2real)
 

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import inspect
+import itertools
+import re
+import textwrap
 import types
 import typing
 from dataclasses import dataclass, field
@@ -21,10 +26,12 @@ class CACConfig:
     """What CAC adds to PPO (Algorithm 1)."""
 
     ccm: CCMLossConfig = field(default_factory=CCMLossConfig)
+    """The CMG loss of Eq. (9), with its entropy term."""
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
     """The model pre-training; its simulated steps count toward the run's budget. Its system
     and seed are always those of the run."""
     cmg_lr: float = 1e-3
+    """Adam learning rate of the CMG (the metric generator)."""
     cmg_batch: int = 1024
     """States drawn from the latest rollout for one CMG gradient step."""
     ppo_updates_per_cmg: int = 3
@@ -53,6 +60,7 @@ class C3MConfig:
     ``ppo.rollout_steps`` per round, like every algorithm)."""
 
     ccm: CCMLossConfig = field(default_factory=CCMLossConfig)
+    """The loss of Eq. (9); its entropy weight is unused."""
     hidden: tuple[int, ...] = (128, 128)
     """Hidden layers of w₁ and w₂."""
     width: int = 32
@@ -60,7 +68,9 @@ class C3MConfig:
     explore_std: float = 0.1
     """Exploration noise on δu while collecting, as a fraction of U's half-width."""
     lr: float = 1e-3
+    """Adam learning rate of the controller and the metric together."""
     batch: int = 1024
+    """States drawn from the latest rollout for one gradient step."""
     grad_steps: int = 10
     """Gradient steps on the CCM loss per round of rollouts."""
 
@@ -77,12 +87,17 @@ class SDLQRConfig:
     """SD-LQR (SPEC §9): the learned factorisation and the Riccati weights."""
 
     hidden: tuple[int, ...] = (128, 128)
+    """Hidden layers of the network giving A_f and B_fⱼ (Tanh)."""
     steps: int = 3000
     """Gradient steps fitting A_f, B_fⱼ to the learned model."""
     batch: int = 1024
+    """State pairs (x, x*) per gradient step."""
     lr: float = 1e-3
+    """Adam learning rate (cosine-decayed to 0 over ``steps``)."""
     q: float = 1.0
+    """State weight: Q = q·I."""
     r: float = 1.0
+    """Control weight: R = r·I."""
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch < 1:
@@ -97,13 +112,17 @@ class TrainConfig:
     """One training run: algorithm, system, seed, budget and every hyper-parameter."""
 
     system: str = "car"
+    """A registered system (``cac systems`` lists them)."""
     algo: str = "cac"
     """A registered algorithm (:mod:`cac.algos.registry`)."""
     preset: str = "custom"
+    """The preset the run started from (smoke, quick, paper); ``custom`` when built by hand."""
     seed: int = 0
+    """Seeds every random stream of the run (environments, actions, networks, dynamics)."""
     total_steps: int = 2_000_000
     """Budget of simulated env-steps, everything included (rollouts, dynamics data)."""
     ppo: PPOConfig = field(default_factory=PPOConfig)
+    """PPO's update (``ppo``, ``cac``) and the rollout shape N × T of every rollout algorithm."""
     cac: CACConfig = field(default_factory=CACConfig)
     """Used by ``algo = "cac"``; its dynamics section by every model-based algorithm."""
     lqr: LQRConfig = field(default_factory=LQRConfig)
@@ -236,3 +255,74 @@ def replace(config: Any, overrides: dict[str, Any]) -> Any:
             raise ValueError(f"unknown config field {path}")
         node[leaf] = value
     return from_dict(type(config), data)
+
+
+class ConfigField(typing.NamedTuple):
+    """One leaf of a resolved config, as ``cac config`` prints it."""
+
+    key: str
+    """Dotted path, the name ``--set`` takes (``ppo.num_envs``)."""
+    value: Any
+    """JSON-ready value (tuples as lists)."""
+    type: str
+    """The field's annotation, e.g. ``int`` or ``tuple[int, ...]``."""
+    description: str
+    """The field's docstring on one line."""
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring written under each field of the dataclass ``cls``, as one plain line.
+
+    Read from the class source with :mod:`ast`: a string expression right after an annotated
+    assignment documents that field (the convention of CleanRL and of this package).
+    """
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        try:
+            source = inspect.getsource(klass)
+        except (OSError, TypeError):  # no source to read (a class made at run time)
+            continue
+        tree = ast.parse(textwrap.dedent(source))
+        body = typing.cast(ast.ClassDef, tree.body[0]).body
+        for node, following in itertools.pairwise(body):
+            if (
+                isinstance(node, ast.AnnAssign)
+                and isinstance(node.target, ast.Name)
+                and isinstance(following, ast.Expr)
+                and isinstance(following.value, ast.Constant)
+                and isinstance(following.value.value, str)
+            ):
+                docs[node.target.id] = _plain(following.value.value)
+    return docs
+
+
+def _plain(doc: str) -> str:
+    """A docstring as one line of plain text: reST roles and literals lose their markup."""
+    text = re.sub(r":\w+:`~?([^`]*)`", r"\1", " ".join(doc.split()))
+    return text.replace("``", "")
+
+
+def describe_config(config: Any, prefix: str = "") -> list[ConfigField]:
+    """Every leaf field of the (nested) config dataclass ``config``, depth first, in order."""
+    hints = typing.get_type_hints(type(config))
+    docs = field_docs(type(config))
+    fields = []
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            fields += describe_config(value, f"{prefix}{f.name}.")
+        else:
+            kind = _type_name(hints[f.name])
+            fields.append(
+                ConfigField(f"{prefix}{f.name}", json_ready(value), kind, docs.get(f.name, ""))
+            )
+    return fields
+
+
+def _type_name(hint: Any) -> str:
+    """``int``, ``tuple[int, ...]``; a ``Literal`` as its choices, ``random|eigen``."""
+    if typing.get_origin(hint) is typing.Literal:
+        return "|".join(str(choice) for choice in typing.get_args(hint))
+    return hint.__name__ if isinstance(hint, type) else str(hint).replace("typing.", "")

@@ -46,6 +46,7 @@ class DynamicsConfig:
     hidden: tuple[int, ...] = (256, 256)
     """Hidden layers of f̂ and B̂ (Tanh)."""
     batch_size: int = 1024
+    """Training transitions per gradient step."""
     lr: float = 1e-3
     """Adam learning rate (cosine-decayed to 0 over ``steps``)."""
     steps: int = 4000

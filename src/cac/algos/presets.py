@@ -3,9 +3,11 @@
 PPO and CAC get the same budget of simulated env-steps in the same preset; CAC spends part of
 it on the transitions its dynamics model is fitted to.
 
-- ``smoke``: seconds; used by the tests and CI. Numbers mean nothing.
+- ``smoke``: seconds; used by the tests and CI: 3 000 steps of 16 environments × 16 steps per
+  update, a tiny dynamics model. Numbers mean nothing.
 - ``quick``: a few minutes per run on a 2-core machine: 256 environments × 64 steps per update
-  (one update sees 16 384 transitions, minibatches of 4096), the paper's other PPO numbers.
+  (one update sees 16 384 transitions, minibatches of 4096), the paper's other PPO numbers;
+  2M steps (Car, TurtleBot), 3M (PVTOL, NeuralLander, Quadrotor).
 - ``paper``: the paper's Table 2 with its update batch of 4 environments × 256 steps
   (minibatches of 256) and the budgets of the authors' code (SPEC §11): 15M steps (Car, PVTOL;
   TurtleBot, for which no budget is published), 31M (NeuralLander), 93M (Quadrotor).

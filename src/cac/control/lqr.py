@@ -26,7 +26,9 @@ class LQRConfig:
     """Weights Q = q·I and R = r·I."""
 
     q: float = 1.0
+    """State weight: Q = q·I."""
     r: float = 1.0
+    """Control weight: R = r·I."""
 
     def __post_init__(self) -> None:
         if not self.q > 0 or not self.r > 0:

@@ -28,20 +28,29 @@ class PPOConfig:
     rollout_steps: int = 64
     """Steps per environment per update (T); one update sees N·T transitions."""
     minibatch_size: int = 4096
+    """Transitions per gradient step (capped at N·T)."""
     epochs: int = 10
     """K epochs over each rollout (stopped early at ``target_kl``)."""
     lr_actor: float = 3e-4
+    """Adam learning rate of the policy."""
     lr_critic: float = 1e-3
+    """Adam learning rate of the critic V."""
     gamma: float = 0.99
+    """Discount factor γ."""
     gae_lambda: float = 0.95
+    """λ of generalised advantage estimation."""
     clip: float = 0.2
+    """ε of the clipped surrogate: the ratio π/π_old is clipped to [1 − ε, 1 + ε]."""
     target_kl: float = 0.03
     """Stop the epochs of an update once the approximate KL to the old policy exceeds this."""
     entropy_coef: float = 1e-2
     """β_π of the policy entropy bonus."""
     max_grad_norm: float = 0.5
+    """Gradients of the policy and of the critic are each clipped to this global norm."""
     actor_hidden: tuple[int, ...] = (64, 64)
+    """Hidden layers of the policy mean μ (Tanh)."""
     critic_hidden: tuple[int, ...] = (128, 128)
+    """Hidden layers of the critic V (Tanh)."""
     init_std: float = 0.3
     """Initial policy std as a fraction of U's half-width."""
 

@@ -16,7 +16,7 @@ from cac.experiments.report import (
     interquartile_mean,
     table1,
 )
-from cac.experiments.sweep import Job, plan, run_sweep
+from cac.experiments.sweep import Job, SweepProgress, plan, run_sweep
 from cac.runs import find_runs
 
 
@@ -65,6 +65,65 @@ def test_failing_job_is_reported_and_the_others_finish(tmp_path):
     assert status[good.out]["status"] == "done"
     saved = json.loads((tmp_path / "sweep.json").read_text())
     assert [r["status"] for r in saved["results"]] == ["failed", "done"]
+
+
+def test_sweep_progress_bar_counts_env_steps_and_prints_job_lines(tmp_path):
+    import io
+
+    jobs = plan(["car"], ["ppo", "lqr"], range(2), "smoke", tmp_path)
+    finished = Path(jobs[3].out)
+    finished.mkdir(parents=True)
+    (finished / "summary.json").write_text(json.dumps({"mauc_mean": 2.0}))
+    stream = io.StringIO()
+    board = SweepProgress(jobs, "sweep", file=stream)
+    budgets = [job.config().total_steps for job in jobs]
+    assert board.bar.total == sum(budgets) == 4 * 3000
+    assert board.bar.n == budgets[3]  # a run finished before the sweep counts from the start
+
+    ppo0, ppo1, lqr0, lqr1 = (job.out for job in jobs)
+    board.advance(ppo0, 0)
+    board.advance(ppo0, 256)
+    board.advance(ppo0, 512)
+    board.advance(lqr0, 0)
+    assert board.bar.n == budgets[3] + 512
+    board.finish({"out": ppo0, "status": "done", "summary": {"mauc_mean": 1.25}, "seconds": 7})
+    board.advance(ppo0, 768)  # a report that arrives after the job's result changes nothing
+    assert board.bar.n == budgets[3] + 3000
+    board.finish({"out": ppo1, "status": "failed", "error": "ValueError: boom", "seconds": 1})
+    board.finish({"out": lqr0, "status": "resumed", "summary": {"mauc_mean": 3.5}, "seconds": 2})
+    board.finish({"out": lqr1, "status": "skipped", "summary": {"mauc_mean": 2.0}})
+    assert board.bar.n == board.bar.total
+    board.close()
+    text = stream.getvalue()
+    assert text.count("start   car / ppo / seed 0") == 1 and "start   car / lqr / seed 0" in text
+    assert "done    car / ppo / seed 0: MAUC 1.250 (7 s)" in text
+    assert "failed  car / ppo / seed 1: ValueError: boom" in text
+    assert "resumed car / lqr / seed 0: MAUC 3.500 (2 s)" in text
+    assert "skipped car / lqr / seed 1: MAUC 2.000 (finished before)" in text
+    assert "12.0k/12.0k" in text and "failed=1" in text
+
+
+def test_local_workers_report_env_steps_after_every_update(tmp_path, capsys, monkeypatch):
+    reports = []
+    advance = SweepProgress.advance
+
+    def record(self, out, env_steps):
+        reports.append((Path(out).name, env_steps))
+        advance(self, out, env_steps)
+
+    monkeypatch.setattr(SweepProgress, "advance", record)
+    good = Job("car", "ppo", 0, "smoke", str(tmp_path / "good"))
+    bad = Job("car", "ppo", 0, "smoke", str(tmp_path / "bad"), {"ppo.num_envs": 0})
+    results = run_sweep([good, bad], tmp_path, workers=2, progress=True)
+    assert {r["status"] for r in results} == {"done", "failed"}
+    # 0 as it starts, then after each of the 11 updates of 256 steps that fit in 3000.
+    config = good.config()
+    steps = [n for name, n in reports if name == "good"]
+    assert steps == list(range(0, config.total_steps, config.steps_per_update))
+    err = capsys.readouterr().err
+    assert "start   car / ppo / seed 0" in err and "done    car / ppo / seed 0: MAUC" in err
+    assert "failed  car / ppo / seed 0: ValueError: ppo.num_envs must be at least 1" in err
+    assert "3.00k/3.00k" in err
 
 
 @pytest.mark.slow

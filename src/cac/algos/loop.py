@@ -49,6 +49,8 @@ LOOP_KEYS = ("config", "run", "env", "generators")
 """Top-level keys of a run checkpoint that belong to the loop, not to the algorithm."""
 
 Log = Callable[[str], None]
+Progress = Callable[[int], None]
+"""Told the run's env-steps so far (budget units) after every update."""
 
 
 def streams(seed: int) -> dict[str, int]:
@@ -162,7 +164,9 @@ class RunState:
 
 class Trainer:
     """One run of a rollout algorithm in ``out``; :meth:`train` runs it to the budget and
-    evaluates the best policy on the test bank."""
+    evaluates the best policy on the test bank. ``on_progress``, if given, is called with the
+    env-steps done so far after every update (a sweep's progress bar); it changes nothing of
+    the run."""
 
     def __init__(
         self,
@@ -172,12 +176,14 @@ class Trainer:
         progress: bool = True,
         log: Log = print,
         force: bool = False,
+        on_progress: Progress | None = None,
     ) -> None:
         cls = algorithm_class(config.algo)
         if not issubclass(cls, RolloutAlgorithm):
             raise ValueError(f"{config.algo} is not trained on rollouts; use cac.algos.train")
         check_budget(config, cls.fits_dynamics)
         self.config, self.run, self.progress, self.log = config, RunPaths.of(out), progress, log
+        self.on_progress = on_progress
         seeds = streams(config.seed)
         self.system = make_system(config.system)
         self.state = RunState()
@@ -298,6 +304,8 @@ class Trainer:
         if s.iteration % c.checkpoint_every == 0 or last:
             self._save_checkpoint()
         bar.update(per_update)
+        if self.on_progress is not None:
+            self.on_progress(s.env_steps)
         post = {"steps/s": f"{s.env_steps / max(s.wall_seconds, 1e-9):.3g}"}
         validated = [r["validation_mauc"] for r in s.rows if "validation_mauc" in r]
         if validated:
@@ -451,12 +459,23 @@ def train(
     progress: bool = True,
     log: Log = print,
     force: bool = False,
+    on_progress: Progress | None = None,
 ) -> dict[str, Any]:
     """Run ``config`` (any registered algorithm) in ``out``; returns the final summary.
 
     ``force`` writes into a directory that holds files but no run (see :func:`prepare_run_dir`).
+    ``on_progress`` is called with the env-steps done after every update of a rollout
+    algorithm; a fitted one (LQR, SD-LQR) has no updates and reports only by returning.
     """
     if issubclass(algorithm_class(config.algo), RolloutAlgorithm):
-        trainer = Trainer(config, out, resume=resume, progress=progress, log=log, force=force)
+        trainer = Trainer(
+            config,
+            out,
+            resume=resume,
+            progress=progress,
+            log=log,
+            force=force,
+            on_progress=on_progress,
+        )
         return trainer.train()
     return fit_run(config, out, resume=resume, progress=progress, log=log, force=force)

@@ -4,28 +4,36 @@ Each job is one ``cac train`` run in its own directory ``OUT/runs/SYSTEM/METHOD/
 sweep is resumable: a job whose directory holds ``summary.json`` is skipped, one with a
 checkpoint continues from it. A failing job is recorded with its error and does not stop the
 others. ``OUT/sweep.json`` lists every job with its status.
+
+Progress is one bar over the env-steps of all jobs (:class:`SweepProgress`) with a status line
+per job. Local workers report their env-steps after every update through a queue; the Ray
+backend reports a job only when it finishes, so there the bar moves by whole budgets.
 """
 
 from __future__ import annotations
 
 import os
+import queue
 import sys
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 from tqdm.auto import tqdm
 
 from cac.algos.config import TrainConfig
 from cac.algos.methods import METHODS
 from cac.io import write_json
+from cac.rundir import RunPaths
 
 BACKENDS = ("local", "ray")
+REPORT_SECONDS = 0.5
+"""How often the sweep reads its workers' progress reports while it waits for results."""
 
 
 @dataclass(frozen=True)
@@ -123,8 +131,11 @@ def check_existing(jobs: Sequence[Job], force: bool = False) -> list[str]:
     return moved
 
 
-def run_job(job: Job) -> dict[str, Any]:
-    """Run one job in this process (one torch thread) and report its status; never raises."""
+def run_job(job: Job, on_progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """Run one job in this process (one torch thread) and report its status; never raises.
+
+    ``on_progress`` is told 0 when training starts, then the env-steps done after every update.
+    """
     import json
 
     import torch
@@ -141,7 +152,11 @@ def run_job(job: Job) -> dict[str, Any]:
 
         config = job.config()
         resume = (out / "config.json").is_file()
-        summary = train(config, out, resume=resume, progress=False, log=lambda m: None)
+        if on_progress is not None:
+            on_progress(0)
+        summary = train(
+            config, out, resume=resume, progress=False, log=lambda m: None, on_progress=on_progress
+        )
         record.update(status="resumed" if resume else "done", summary=summary)
     except Exception as e:  # a failing job is reported, the others go on
         record.update(
@@ -181,22 +196,136 @@ def die_with_parent(parent: int, poll_seconds: float = 1.0) -> None:
     threading.Thread(target=watch, name="die-with-parent", daemon=True).start()
 
 
-def _local(jobs: list[Job], workers: int) -> Iterable[dict[str, Any]]:
+class SweepProgress:
+    """One bar over the env-steps of all jobs, with a status line per job printed above it.
+
+    The bar's total is Σ each job's ``total_steps``; it shows the rate and the ETA. A job
+    advances it as it reports its env-steps (:meth:`advance`); a finished job, whatever its
+    status, counts its whole budget, as nothing of it is left to do. Jobs finished before the
+    sweep started count from the start, so that they do not inflate the rate. Reports of a job
+    that has already finished are ignored: they may arrive after its result.
+    """
+
+    def __init__(
+        self, jobs: Sequence[Job], desc: str, enabled: bool = True, file: TextIO | None = None
+    ) -> None:
+        self.budgets = {job.out: _budget(job) for job in jobs}
+        self.labels = {job.out: f"{job.system} / {job.method} / seed {job.seed}" for job in jobs}
+        self.finished = {job.out for job in jobs if RunPaths.of(job.out).summary.is_file()}
+        self.steps = {
+            out: budget if out in self.finished else 0 for out, budget in self.budgets.items()
+        }
+        self.started: set[str] = set()
+        self.failed = 0
+        self.enabled = enabled
+        self.file = file if file is not None else sys.stderr
+        self.bar = tqdm(
+            total=sum(self.budgets.values()),
+            initial=sum(self.steps.values()),
+            desc=desc,
+            unit="step",
+            unit_scale=True,
+            disable=not enabled,
+            file=self.file,
+        )
+
+    def advance(self, out: str, env_steps: int) -> None:
+        """Job ``out`` has done ``env_steps``; its first report prints its start line."""
+        if out in self.finished:
+            return
+        if out not in self.started:
+            self.started.add(out)
+            self._write(f"start   {self.labels[out]}")
+        self._move(out, min(env_steps, self.budgets[out]))
+
+    def finish(self, result: dict[str, Any]) -> None:
+        """Job ``result["out"]`` ended (a record of :func:`run_job`): its status line."""
+        out, status = result["out"], result["status"]
+        self.finished.add(out)
+        self._move(out, self.budgets[out])
+        label = self.labels[out]
+        if status == "failed":
+            self.failed += 1
+            self._write(f"failed  {label}: {result['error']}")
+        else:
+            mauc = result.get("summary", {}).get("mauc_mean")
+            score = f"MAUC {mauc:.3f}" if isinstance(mauc, (int, float)) else "no MAUC"
+            when = "finished before" if status == "skipped" else f"{result['seconds']:.0f} s"
+            self._write(f"{status:<7} {label}: {score} ({when})")
+        self.bar.set_postfix(failed=self.failed)
+
+    def close(self) -> None:
+        self.bar.close()
+
+    def _move(self, out: str, steps: int) -> None:
+        delta = steps - self.steps[out]
+        if delta > 0:
+            self.steps[out] = steps
+            self.bar.update(delta)
+
+    def _write(self, line: str) -> None:
+        if self.enabled:
+            tqdm.write(line, file=self.file)
+
+
+def _budget(job: Job) -> int:
+    try:
+        return job.config().total_steps
+    except ValueError:  # the job fails as it starts, with this error in its record
+        return 0
+
+
+_REPORTS: Any = None
+"""In a local worker process: the sweep's queue of (job out, env-steps) progress reports."""
+
+
+def _start_worker(parent: int, reports: Any) -> None:
+    global _REPORTS
+    die_with_parent(parent)
+    _REPORTS = reports
+
+
+def _run_reporting(job: Job) -> dict[str, Any]:
+    """:func:`run_job` in a local worker, its progress put on the sweep's queue."""
+    reports = _REPORTS
+    return run_job(job, lambda steps: reports.put((job.out, steps)))
+
+
+def _local(
+    jobs: list[Job], workers: int, on_report: Callable[[str, int], None]
+) -> Iterable[dict[str, Any]]:
     # spawn: a fresh interpreter per worker, so no torch thread pool is inherited by fork.
     # Workers read the thread variables at start-up; the caller's are restored afterwards.
     saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
     os.environ.update(dict.fromkeys(saved, "1"))
+    context = get_context("spawn")
+    # A plain queue handed to each worker as it starts: a Manager's queue would need a server
+    # process, which would outlive a killed sweep.
+    reports = context.Queue()
+
+    def drain() -> None:
+        while True:
+            try:
+                out, steps = reports.get_nowait()
+            except queue.Empty:
+                return
+            on_report(out, steps)
+
     try:
         with ProcessPoolExecutor(
             max_workers=workers,
-            mp_context=get_context("spawn"),
-            initializer=die_with_parent,
-            initargs=(os.getpid(),),
+            mp_context=context,
+            initializer=_start_worker,
+            initargs=(os.getpid(), reports),
         ) as pool:
-            futures = [pool.submit(run_job, job) for job in jobs]
-            for future in as_completed(futures):
-                yield future.result()
+            pending = {pool.submit(_run_reporting, job) for job in jobs}
+            while pending:
+                done, pending = wait(pending, timeout=REPORT_SECONDS, return_when=FIRST_COMPLETED)
+                drain()
+                for future in done:
+                    yield future.result()
     finally:
+        reports.close()
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
@@ -241,7 +370,8 @@ def run_sweep(
     """Run ``jobs`` on ``backend``; writes ``OUT/sweep.json`` after every finished job.
 
     Existing runs are checked against the jobs first (:func:`check_existing`; ``force``
-    moves stale ones aside).
+    moves stale ones aside). With ``progress``, a :class:`SweepProgress` bar and status lines
+    go to stderr.
     """
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose from: {', '.join(BACKENDS)}")
@@ -250,15 +380,16 @@ def run_sweep(
     check_existing(jobs, force)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    stream = _local(jobs, workers) if backend == "local" else _ray(jobs, workers, address)
+    board = SweepProgress(jobs, f"sweep ({backend})", enabled=progress)
+    if backend == "local":
+        stream = _local(jobs, workers, board.advance)
+    else:
+        stream = _ray(jobs, workers, address)
     results: list[dict[str, Any]] = []
-    bar = tqdm(total=len(jobs), desc=f"sweep ({backend})", unit="run", disable=not progress)
     start = time.perf_counter()
     for result in stream:
         results.append(result)
-        failed = sum(r["status"] == "failed" for r in results)
-        bar.update(1)
-        bar.set_postfix(failed=failed)
+        board.finish(result)
         if on_result is not None:
             on_result(result)
         write_json(
@@ -271,5 +402,5 @@ def run_sweep(
                 "results": sorted(results, key=lambda r: r["out"]),
             },
         )
-    bar.close()
+    board.close()
     return sorted(results, key=lambda r: r["out"])

@@ -18,7 +18,7 @@ def test_banks_are_fixed_and_disjoint_from_run_seeds():
     assert not torch.equal(a.references.x, v.references.x)
     assert a.episodes == 100 and a.references.size == 10
     seeds = {bank_seed(s, split) for s in available_systems() for split in ("test", "validation")}
-    assert len(seeds) == 10 and min(seeds) > MAX_SEED
+    assert len(seeds) == 2 * len(available_systems()) and min(seeds) > MAX_SEED
     with pytest.raises(ValueError, match="unknown bank 'train'"):
         bank_seed("car", "train")
 

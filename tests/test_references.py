@@ -81,7 +81,12 @@ def test_states_follow_the_step_rule_until_termination(system):
 def test_same_seed_same_references_different_seed_different(system):
     a, b, c = _bank(system, 8, 5), _bank(system, 8, 5), _bank(system, 8, 6)
     assert torch.equal(a.x, b.x) and torch.equal(a.u, b.u) and torch.equal(a.length, b.length)
-    assert not torch.equal(a.u, c.u)
+    spec = system.spec
+    # A regulation task (X₀ one point, no sinusoid: Segway, CartPole) has a single reference.
+    if spec.x0_bounds[0] == spec.x0_bounds[1] and not any(spec.ref_scale):
+        assert torch.equal(a.x, c.x) and torch.equal(a.u, c.u)
+    else:
+        assert not torch.equal(a.u, c.u)
 
 
 def test_rollout_stops_at_first_termination():

@@ -6,8 +6,10 @@ import torch
 from cac.systems import (
     PVTOL,
     Car,
+    CartPole,
     NeuralLander,
     Quadrotor,
+    Segway,
     TurtleBot,
     available_systems,
     make_system,
@@ -19,8 +21,16 @@ from tests.conftest import random_states
 G = 9.81
 
 
-def test_registry_lists_the_five_systems():
-    assert available_systems() == ["car", "pvtol", "neurallander", "quadrotor", "turtlebot"]
+def test_registry_lists_the_seven_systems():
+    assert available_systems()[:7] == [
+        "car",
+        "pvtol",
+        "neurallander",
+        "quadrotor",
+        "turtlebot",
+        "segway",
+        "cartpole",
+    ]
 
 
 def test_unknown_system_lists_valid_names():
@@ -183,6 +193,59 @@ def test_turtlebot_equations():
     torch.testing.assert_close(tb.f(x), torch.zeros(1, 3, dtype=torch.float64))
 
 
+def test_segway_equations():
+    seg = make_system("segway")
+    p, theta, v, omega = 0.5, 0.3, -0.4, 1.2
+    x = torch.tensor([[p, theta, v, omega]], dtype=torch.float64)
+    c, s = math.cos(theta), math.sin(theta)
+    v_dot = (c * (9.8 * s + 11.5 * v) + 68.4 * v - 1.2 * omega**2 * s) / (c - 24.7)
+    omega_dot = (-58.8 * v * c - 243.5 * v - s * (208.3 + omega**2 * c)) / (c**2 - 24.7)
+    expected = torch.tensor([[v, omega, v_dot, omega_dot]], dtype=torch.float64)
+    torch.testing.assert_close(seg.f(x), expected)
+    b = [0.0, 0.0, (-1.8 * c - 10.9) / (c - 24.7), (9.3 * c + 38.6) / (c**2 - 24.7)]
+    torch.testing.assert_close(seg.B(x)[0], torch.tensor(b, dtype=torch.float64)[:, None])
+    # At θ = 0: B = [0, 0, 12.7/23.7, −47.9/23.7]ᵀ, and upright rest is an equilibrium.
+    rest = torch.zeros(1, 4, dtype=torch.float64)
+    b0 = torch.tensor([0, 0, 12.7 / 23.7, -47.9 / 23.7], dtype=torch.float64)
+    torch.testing.assert_close(seg.B(rest)[0, :, 0], b0)
+    torch.testing.assert_close(seg.f(rest), rest)
+
+
+def test_cartpole_equations():
+    cp = make_system("cartpole")
+    theta, v, omega = 0.4, 0.2, -0.7
+    x = torch.tensor([[1.0, theta, v, omega]], dtype=torch.float64)
+    c, s = math.cos(theta), math.sin(theta)
+    d = 1 + s**2  # m_c + m_p sin²θ with m_c = m_p = 1
+    v_dot = s * (omega**2 - G * c) / d
+    omega_dot = (omega**2 * c * s - 2 * G * s) / d
+    expected = torch.tensor([[v, omega, v_dot, omega_dot]], dtype=torch.float64)
+    torch.testing.assert_close(cp.f(x), expected)
+    torch.testing.assert_close(
+        cp.B(x)[0], torch.tensor([[0.0], [0.0], [1 / d], [c / d]], dtype=torch.float64)
+    )
+    rest = torch.zeros(1, 4, dtype=torch.float64)
+    torch.testing.assert_close(cp.f(rest), rest)
+    # l and the masses enter where SPEC §13.4 puts them.
+    heavy = make_system("cartpole", cart_mass=2.0, pole_mass=0.5, length=2.0)
+    d = 2 + 0.5 * s**2
+    omega_dot = (0.5 * 2 * omega**2 * c * s - 2.5 * G * s) / (2 * d)
+    torch.testing.assert_close(heavy.f(x)[0, CartPole.OMEGA].item(), omega_dot)
+    torch.testing.assert_close(heavy.B(x)[0, CartPole.OMEGA, 0].item(), c / (2 * d))
+
+
+@pytest.mark.parametrize("name", ["segway", "cartpole"])
+def test_regulation_reference_is_the_rest_state(name):
+    """x* ≡ 0 and u* ≡ 0: X₀ is the origin, u* has no sinusoid, and f(0) = 0 keeps x* there."""
+    from cac.sim.references import sample_references
+
+    system = make_system(name)
+    refs = sample_references(system, 4, torch.Generator().manual_seed(0))
+    assert torch.all(refs.x == 0) and torch.all(refs.u == 0)
+    assert torch.all(refs.length == system.spec.steps)
+    assert system.spec.steps == {"segway": 200, "cartpole": 333}[name]
+
+
 def _response(system, x, j, amount):
     """ẋ(x, u₀ + amount·e_j) − ẋ(x, u₀) with u₀ the middle of U."""
     u0 = ((system.u_min + system.u_max) / 2).to(x.dtype).expand(x.shape[0], -1)
@@ -207,16 +270,24 @@ def _response(system, x, j, amount):
         ("turtlebot", [-1, 0, math.pi / 2], TurtleBot.V, TurtleBot.PY, 1),
         ("turtlebot", [-1, 0, math.pi], TurtleBot.V, TurtleBot.PX, -1),
         ("turtlebot", [-1, 0, 1.0], TurtleBot.OMEGA, TurtleBot.THETA, 1),
+        ("segway", [0, 0, 0, 0], Segway.U, Segway.V, 1),
+        ("segway", [0, 0, 0, 0], Segway.U, Segway.OMEGA, -1),
+        ("cartpole", [0, 0, 0, 0], CartPole.FORCE, CartPole.V, 1),
+        ("cartpole", [0, 0, 0, 0], CartPole.FORCE, CartPole.OMEGA, 1),
     ],
 )
 def test_sign_of_control_response(name, x, control, coordinate, sign):
     system = make_system(name)
     response = _response(system, torch.tensor([x], dtype=torch.float64), control, 0.1)
     assert sign * response[coordinate] > 0
-    others = torch.ones(system.n, dtype=torch.bool)
-    others[coordinate] = False
-    if name != "pvtol":  # each PVTOL rotor moves both v_z and φ̇
-        assert torch.all(response[others].abs() < 1e-12)
+    # One PVTOL rotor moves v_z and φ̇; the one Segway and CartPole input moves v and ω.
+    coupled = {
+        "pvtol": {PVTOL.VZ, PVTOL.PHI_DOT},
+        "segway": {Segway.V, Segway.OMEGA},
+        "cartpole": {CartPole.V, CartPole.OMEGA},
+    }
+    others = [i for i in range(system.n) if i not in coupled.get(name, {coordinate})]
+    assert torch.all(response[others].abs() < 1e-12)
 
 
 def test_quadrotor_thrust_and_pitch_couple_into_velocity():

@@ -151,12 +151,14 @@ def cmd_certify(args: argparse.Namespace) -> int:
     from cac.experiments.certify import certify, format_report
     from cac.io import write_json
     from cac.models.policy import load_policy
-    from cac.systems import make_system
+    from cac.systems import make_system, system_name
 
     learned = load_dynamics(args.dynamics)
     cmg = load_metric(args.metric)
     policy = None if args.policy is None else load_policy(args.policy)
-    if cmg.config.system != learned.name or (policy and policy.config.system != learned.name):
+    # A policy names its system as the run does (module:Class for a user's own robot).
+    policy_system = None if policy is None else system_name(policy.config.system)
+    if cmg.config.system != learned.name or policy_system not in (None, learned.name):
         raise ValueError(
             f"the dynamics are for {learned.name}, the metric for {cmg.config.system}"
             + (f", the policy for {policy.config.system}" if policy else "")

@@ -31,6 +31,7 @@ from cac.models.policy import FeedbackPolicy
 from cac.rl.storage import Rollout
 from cac.rundir import RunPaths
 from cac.sim.rewards import RewardFn, tracking_reward
+from cac.systems import system_name
 from cac.systems.base import ControlAffineSystem
 
 Generators = dict[str, torch.Generator]
@@ -38,8 +39,12 @@ Generators = dict[str, torch.Generator]
 
 
 def check_trained_for(path: Path, system: str, config: TrainConfig) -> None:
-    """Refuse a saved network or model of another system than the run's config names."""
-    if system != config.system:
+    """Refuse a saved network or model of another system than the run's config names.
+
+    Names are compared as registry names: a learned model knows its system by ``SPEC.name``
+    (``myrobot``), the config by the name it was given (``myrobot:MyRobot``).
+    """
+    if system_name(system) != system_name(config.system):
         raise ValueError(
             f"{path} was trained for {system!r}, but the run's config.json names "
             f"{config.system!r}: the config was edited, or the file comes from another run"

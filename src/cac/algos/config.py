@@ -13,7 +13,7 @@ from cac.certificates.losses import CCMLossConfig
 from cac.control.lqr import LQRConfig
 from cac.rl.ppo import PPOConfig
 from cac.sim.tracking import check_seed
-from cac.systems import available_systems
+from cac.systems import check_system
 
 
 @dataclass(frozen=True)
@@ -97,6 +97,8 @@ class TrainConfig:
     """One training run: algorithm, system, seed, budget and every hyper-parameter."""
 
     system: str = "car"
+    """A registry name, or ``module:Class`` for a system of your own (imported again whenever the
+    run is loaded)."""
     algo: str = "cac"
     """A registered algorithm (:mod:`cac.algos.registry`)."""
     preset: str = "custom"
@@ -120,10 +122,7 @@ class TrainConfig:
     """torch intra-op threads."""
 
     def __post_init__(self) -> None:
-        if self.system not in available_systems():
-            raise ValueError(
-                f"unknown system {self.system!r}; choose one of: {', '.join(available_systems())}"
-            )
+        check_system(self.system)
         # Imported here: the registry imports the algorithms, which import this module.
         from cac.algos.registry import algorithm_class
 

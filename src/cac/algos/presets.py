@@ -9,6 +9,9 @@ it on the transitions its dynamics model is fitted to.
 - ``paper``: the paper's Table 2 with its update batch of 4 environments × 256 steps
   (minibatches of 256) and the budgets of the authors' code (SPEC §11): 15M steps (Car, PVTOL;
   TurtleBot, for which no budget is published), 31M (NeuralLander), 93M (Quadrotor).
+
+A system without budgets of its own (the Segway, the CartPole, a ``module:Class`` of yours) gets
+the Car's: 2M steps in ``quick``, 15M in ``paper``.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ from typing import Any
 from cac.algos.config import TrainConfig, replace
 from cac.algos.registry import algorithm_class
 from cac.sim.tracking import check_seed
-from cac.systems import available_systems
+from cac.systems import check_system
 
 PRESETS = ("smoke", "quick", "paper")
 
@@ -29,6 +32,8 @@ _QUICK_STEPS = {
     "quadrotor": 3_000_000,
     "turtlebot": 2_000_000,
 }
+_DEFAULT_BUDGET = "car"
+"""Whose budgets a system missing from the tables gets."""
 _PAPER_STEPS = {
     "car": 15_000_000,
     "pvtol": 15_000_000,
@@ -57,7 +62,7 @@ def _overrides(name: str, system: str) -> dict[str, Any]:
         }
     if name == "quick":
         return {
-            "total_steps": _QUICK_STEPS[system],
+            "total_steps": _QUICK_STEPS.get(system, _QUICK_STEPS[_DEFAULT_BUDGET]),
             "eval_every": 5,
             "checkpoint_every": 5,
             "cac.dynamics.steps": 1500,
@@ -65,7 +70,7 @@ def _overrides(name: str, system: str) -> dict[str, Any]:
             "cac.dynamics.heldout_transitions": 10_000,
         }
     return {
-        "total_steps": _PAPER_STEPS[system],
+        "total_steps": _PAPER_STEPS.get(system, _PAPER_STEPS[_DEFAULT_BUDGET]),
         "ppo.num_envs": 4,
         "ppo.rollout_steps": 256,
         "ppo.minibatch_size": 256,
@@ -86,10 +91,7 @@ def preset_config(
         raise ValueError(f"unknown preset {name!r}; choose one of: {', '.join(PRESETS)}")
     algorithm_class(algo)
     check_overrides(overrides)
-    if system not in available_systems():
-        raise ValueError(
-            f"unknown system {system!r}; choose one of: {', '.join(available_systems())}"
-        )
+    check_system(system)
     base = TrainConfig(system=system, algo=algo, preset=name, seed=check_seed(seed))
     values = {**_overrides(name, system), **overrides}
     return replace(base, values)

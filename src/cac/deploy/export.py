@@ -14,7 +14,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from cac.deploy.units import UNITS
+from cac.deploy.units import units_of
 from cac.io import atomic_write, write_json
 from cac.models.policy import FeedbackPolicy
 
@@ -101,7 +101,7 @@ def export_run(run_dir: str | Path, out: str | Path, fmt: str = "onnx") -> dict[
     if program is None:  # only the legacy exporter (dynamo=False) returns nothing
         raise RuntimeError("the ONNX exporter returned no program")
     atomic_write(out, lambda path: program.save(str(path)))
-    state_units, control_units = UNITS[system.name]
+    state_units, control_units = units_of(system)
     spec = system.spec
     metadata = {
         "format": METADATA_FORMAT,

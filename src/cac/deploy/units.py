@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from cac.systems import ControlAffineSystem
+
 UNITS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "car": (("m", "m", "rad", "m/s"), ("rad/s", "m/s^2")),
     "pvtol": (("m", "m", "rad", "m/s", "m/s", "rad/s"), ("N", "N")),
@@ -13,3 +15,12 @@ UNITS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     "turtlebot": (("m", "m", "rad"), ("m/s", "rad/s")),
 }
 """System → (state units, control units), in the order of the spec's names."""
+
+
+def units_of(system: ControlAffineSystem) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(state units, control units) of ``system``: :data:`UNITS` for the paper's systems, else
+    the spec's ``state_units`` / ``control_units``, with ``""`` where a unit is not given."""
+    if system.name in UNITS:
+        return UNITS[system.name]
+    spec = system.spec
+    return spec.state_units or ("",) * spec.n, spec.control_units or ("",) * spec.m

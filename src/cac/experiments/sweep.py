@@ -56,16 +56,13 @@ def plan(
 ) -> list[Job]:
     """Every (system, method, seed) job, with clear errors for unknown names."""
     from cac.algos.presets import PRESETS
-    from cac.systems import available_systems
+    from cac.systems import check_system, system_name
 
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise ValueError(f"unknown method {unknown[0]!r}; choose from: {', '.join(METHODS)}")
-    bad = [s for s in systems if s not in available_systems()]
-    if bad:
-        raise ValueError(
-            f"unknown system {bad[0]!r}; choose from: {', '.join(available_systems())}"
-        )
+    for system in systems:
+        check_system(system)
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose from: {', '.join(PRESETS)}")
     root = Path(out) / "runs"
@@ -75,7 +72,8 @@ def plan(
             method,
             seed,
             preset,
-            str(root / system / method / f"seed{seed}"),
+            # A module:Class system's directory is its registry name, free of the colon.
+            str(root / system_name(system) / method / f"seed{seed}"),
             overrides or {},
         )
         for system in systems

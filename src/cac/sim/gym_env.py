@@ -3,7 +3,7 @@
 Observations are a ``Dict`` of the named fields (x, x_ref, u_ref, t) at the same step index;
 actions are δu, and the environment applies u = clip_U(u* + δu). Registered ids:
 ``cac/Car-v0``, ``cac/PVTOL-v0``, ``cac/NeuralLander-v0``, ``cac/Quadrotor-v0``,
-``cac/TurtleBot3-v0`` (available after ``import cac``).
+``cac/TurtleBot3-v0``, ``cac/Segway-v0``, ``cac/CartPole-v0`` (available after ``import cac``).
 """
 
 from __future__ import annotations

@@ -8,6 +8,8 @@ GYM_IDS = {
     "neurallander": "cac/NeuralLander-v0",
     "quadrotor": "cac/Quadrotor-v0",
     "turtlebot": "cac/TurtleBot3-v0",
+    "segway": "cac/Segway-v0",
+    "cartpole": "cac/CartPole-v0",
 }
 """System name → gymnasium id."""
 

@@ -1,4 +1,8 @@
-"""The five tracking systems and their registry.
+"""The tracking systems, their base class and their registry.
+
+The five systems of the paper and the Segway and CartPole of SPEC §13.4, the last two written
+through the same extension API as a user's own robot (:class:`ControlAffineSystem`,
+:func:`register_system`, ``make_system("module:Class")``).
 
 >>> from cac.systems import make_system
 >>> car = make_system("car")
@@ -8,47 +12,42 @@
 
 from __future__ import annotations
 
-from cac.systems.base import ControlAffineSystem, SystemSpec, null_space_basis
+from cac.systems.base import ControlAffineSystem, NoParams, SystemSpec, null_space_basis
 from cac.systems.car import Car
+from cac.systems.cartpole import CartPole
 from cac.systems.neural_lander import NeuralLander
 from cac.systems.pvtol import PVTOL
 from cac.systems.quadrotor import Quadrotor
+from cac.systems.registry import (
+    available_systems,
+    check_system,
+    make_system,
+    register_system,
+    system_class,
+    system_name,
+)
+from cac.systems.segway import Segway
 from cac.systems.turtlebot import TurtleBot
 
-_REGISTRY: dict[str, type[ControlAffineSystem]] = {
-    cls.SPEC.name: cls for cls in (Car, PVTOL, NeuralLander, Quadrotor, TurtleBot)
-}
-
-
-def available_systems() -> list[str]:
-    """Registry names of the systems, in the paper's order."""
-    return list(_REGISTRY)
-
-
-def make_system(name: str, **params: float) -> ControlAffineSystem:
-    """The system called ``name`` with its nominal constants, or with some replaced.
-
-    >>> make_system("pvtol", mass=0.5).params.mass
-    0.5
-    """
-    key = name.strip().lower().replace("-", "").replace("_", "")
-    aliases = {"turtlebot3": "turtlebot"}
-    key = aliases.get(key, key)
-    if key not in _REGISTRY:
-        raise ValueError(f"unknown system {name!r}; choose one of: {', '.join(_REGISTRY)}")
-    system = _REGISTRY[key]()
-    return system.with_params(**params) if params else system
-
+for _cls in (Car, PVTOL, NeuralLander, Quadrotor, TurtleBot, Segway, CartPole):
+    register_system(_cls)
 
 __all__ = [
     "PVTOL",
     "Car",
+    "CartPole",
     "ControlAffineSystem",
     "NeuralLander",
+    "NoParams",
     "Quadrotor",
+    "Segway",
     "SystemSpec",
     "TurtleBot",
     "available_systems",
+    "check_system",
     "make_system",
     "null_space_basis",
+    "register_system",
+    "system_class",
+    "system_name",
 ]

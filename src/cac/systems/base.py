@@ -55,6 +55,11 @@ class SystemSpec:
     """Number of sinusoids fᵢ = 1 … ref_frequencies in a reference control."""
     ref_clip: float = 0.75
     """Reference controls are clipped to ``ref_clip`` · U (paper §B.2)."""
+    state_units: tuple[str, ...] = ()
+    """Unit of each state coordinate (``"m"``, ``"rad"``), written into exported metadata;
+    empty when not given."""
+    control_units: tuple[str, ...] = ()
+    """Unit of each control coordinate; empty when not given."""
 
     def __post_init__(self) -> None:
         n, m = len(self.state_names), len(self.control_names)
@@ -69,9 +74,18 @@ class SystemSpec:
                 raise ValueError(f"{self.name}: {field} must have {size} entries per side")
             if any(a > b for a, b in zip(lo, hi, strict=True)):
                 raise ValueError(f"{self.name}: {field} has a lower bound above its upper bound")
+        # A reference starts in X₀; outside X its first step would already leave the box.
+        (x0_lo, x0_hi), (x_lo, x_hi) = self.x0_bounds, self.x_bounds
+        if any(a < b for a, b in zip(x0_lo, x_lo, strict=True)) or any(
+            a > b for a, b in zip(x0_hi, x_hi, strict=True)
+        ):
+            raise ValueError(f"{self.name}: x0_bounds must lie inside x_bounds")
         for field in ("u_base", "ref_scale", "ref_column"):
             if len(getattr(self, field)) != m:
                 raise ValueError(f"{self.name}: {field} must have {m} entries")
+        for field, size in (("state_units", n), ("control_units", m)):
+            if getattr(self, field) and len(getattr(self, field)) != size:
+                raise ValueError(f"{self.name}: {field} must be empty or have {size} entries")
         for field in ("position_idx", "wrapped_idx"):
             if any(not 0 <= i < n for i in getattr(self, field)):
                 raise ValueError(f"{self.name}: {field} indexes outside the state")
@@ -113,16 +127,37 @@ def _bound_tensor(values: tuple[float, ...]) -> Tensor:
     return torch.tensor(values, dtype=torch.float32)
 
 
-class ControlAffineSystem:
-    """A robot ẋ = f(x) + B(x)u with its task constants.
+@dataclass(frozen=True)
+class NoParams:
+    """The physical constants of a system that declares none."""
 
-    Subclasses define ``SPEC`` (a :class:`SystemSpec`), ``Params`` (a frozen dataclass of physical
-    constants, which perturbation studies scale) and the pure batched functions :meth:`f` and
-    :meth:`B`. Everything else (Euler step, errors, B⊥) is derived here once.
+
+class ControlAffineSystem:
+    """A robot ẋ = f(x) + B(x)u with its task constants: the base class of every system.
+
+    A subclass, shipped or a user's own, provides:
+
+    - ``SPEC``: a :class:`SystemSpec`, the task. Its ``name`` is the registry name (lower-case
+      letters and digits); it gives the state and control names, the boxes X, U, X₀, Xₑ, ``dt``,
+      the ``horizon`` T, the ``position_idx`` whose bounds end an episode, and the reference
+      rule: u*(t) = ``u_base`` + ``ref_scale`` · (a sinusoid per ``ref_column``), from
+      x*₀ ~ U(X₀). ``ref_scale`` 0 and X₀ = {x_eq} with f(x_eq) + B(x_eq)·u_base = 0 make a
+      regulation task, x* ≡ x_eq (the Segway, the CartPole).
+    - :meth:`f`: the drift, a pure batched function ``(N, n) → (N, n)`` in the dtype of x.
+    - :meth:`B`: the actuation matrix ``(N, n) → (N, n, m)``, or ``constant_B`` where it does
+      not depend on x.
+    - optionally ``Params``, a frozen dataclass of physical constants with defaults (the names
+      ``with_params`` and ``--perturb`` scale; none by default), and :meth:`reference_base`
+      where u_base depends on x*₀.
+
+    B⊥ (an orthonormal basis of the null space of Bᵀ, by SVD), the Euler step, state errors and
+    angle wrapping are derived here once. :func:`cac.systems.register_system` checks a subclass
+    on a test state and registers it; ``make_system("module:Class")`` does so for a class
+    outside the package.
     """
 
     SPEC: ClassVar[SystemSpec]
-    Params: ClassVar[type]
+    Params: ClassVar[type] = NoParams
     constant_B: Tensor | None = None
     """B as an (n, m) float64 matrix where it does not depend on x (xdot then skips a batched
     matmul); cast to the dtype of x on use, so float64 computations stay exact."""

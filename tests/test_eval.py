@@ -75,3 +75,50 @@ def test_inference_time_is_positive_and_uses_one_state():
     obs = Observation(torch.zeros(5, 4), torch.zeros(5, 4), torch.zeros(5, 2), torch.zeros(5, 1))
     ms = inference_time_ms(controller, obs, warmup=2, repeats=5)
     assert ms > 0 and set(seen) == {1} and torch.get_num_threads() >= 1
+
+
+def test_eval_command_writes_its_own_folder_beside_the_training_one(tmp_path, capsys):
+    import hashlib
+    import json
+
+    import pandas as pd
+
+    from cac.cli import main
+    from cac.runs import find_runs
+
+    run = tmp_path / "run"
+    argv = ["train", "--system", "car", "--algo", "ppo", "--preset", "smoke", "--out", str(run)]
+    assert main([*argv, "--set", "ppo.epochs=1", "--json"]) == 0
+    trained = json.loads(capsys.readouterr().out)
+
+    def digest(folder):
+        return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in folder.iterdir()}
+
+    test_files = digest(run / "test")
+    assert main(["eval", str(run), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    out = run / "eval-test"
+    assert summary["out"] == str(out) and summary["run"] == str(run)
+    assert summary["mauc_mean"] == trained["mauc_mean"]
+    assert {p.name for p in out.iterdir()} == {
+        "episodes.csv",
+        "steps.csv",
+        "tracking.png",
+        "summary.json",
+    }
+    assert json.loads((out / "summary.json").read_text()) == summary
+    assert pd.read_csv(out / "episodes.csv")["mauc"].mean() == pytest.approx(summary["mauc_mean"])
+    assert digest(run / "test") == test_files  # training's final evaluation is left alone
+
+    assert main(["eval", str(run), "--bank", "validation"]) == 0
+    assert f"wrote {run / 'eval-validation' / 'episodes.csv'}" in capsys.readouterr().out
+
+    nominal = digest(out)
+    for spelling in ("delay=2,noise=0.05", " noise=0.05 , delay=2.0"):
+        assert main(["eval", str(run), "--perturb", spelling, "--json"]) == 0
+        perturbed = json.loads(capsys.readouterr().out)
+        assert perturbed["out"] == str(run / "eval-test-perturbed-noise=0.05,delay=2")
+    assert perturbed["mauc_mean"] != summary["mauc_mean"]
+    assert digest(out) == nominal  # a perturbed evaluation has its own folder
+    runs, unfinished = find_runs(tmp_path)
+    assert [r.path for r in runs] == [run] and unfinished == []

@@ -90,6 +90,33 @@ def test_perturbation_errors_are_clear():
         Perturbation(disturbance=-1)
 
 
+@pytest.mark.parametrize(
+    ("text", "spec"),
+    [
+        ("", ""),
+        ("seed=4", ""),  # nothing random to seed: the nominal plant
+        ("kind=sinusoid,delay=1", "delay=1"),  # the kind of no disturbance changes nothing
+        ("delay=2, noise=0.05", "noise=0.05,delay=2"),
+        ("noise=0.05,delay=2.0", "noise=0.05,delay=2"),
+        (
+            "mass=1.2,seed=3,disturbance=0.1,kind=sinusoid,inertia=0.9",
+            "disturbance=0.1,kind=sinusoid,inertia=0.9,mass=1.2,seed=3",
+        ),
+    ],
+)
+def test_perturbation_spec_is_canonical_and_parses_back(text, spec):
+    def effect(q: Perturbation):
+        """What changes the plant: the kind only with a disturbance, the seed with randomness."""
+        random = q.disturbance > 0 or q.noise > 0
+        kind = q.kind if q.disturbance > 0 else None
+        return q.disturbance, kind, q.params, q.noise, q.delay, q.seed if random else None
+
+    p = parse_perturbation(text)
+    assert p.spec() == spec
+    again = parse_perturbation(spec)
+    assert again.spec() == spec and effect(again) == effect(p)
+
+
 def test_eval_perturb_and_robustness_commands(tmp_path, capsys):
     import json
 

@@ -93,7 +93,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             f"{system.name} / {args.controller} on the {args.bank} bank "
             f"({bank.episodes} episodes): MAUC {summary['mauc_mean']:.3f}{ci_text} (95% CI)"
         )
-        print(f"wrote {out / 'episodes.csv'}, {out / 'steps.csv'}, {out / 'tracking.png'}")
+        _print_written(out)
     return 0
 
 
@@ -240,13 +240,18 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from cac.runs import evaluate_run
 
     perturbation = parse_perturbation(args.perturb) if args.perturb else None
-    summary = evaluate_run(args.run, args.bank, perturbation=perturbation)
-    summary["run"] = str(args.run)
+    summary = evaluate_run(args.run, args.bank, write=True, perturbation=perturbation)
     if args.json:
         _print_json(summary)
     else:
         print(_summary_line(summary))
+        _print_written(Path(summary["out"]))
     return 0
+
+
+def _print_written(out: Path) -> None:
+    names = ("episodes.csv", "steps.csv", "tracking.png", "summary.json")
+    print("wrote " + ", ".join(str(out / name) for name in names))
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -403,9 +408,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_systems)
 
+    from cac.eval.controllers import builtin_controllers
+
     p = sub.add_parser("simulate", help="run a controller on an evaluation bank")
     p.add_argument("--system", required=True)
-    p.add_argument("--controller", default="open-loop")
+    p.add_argument(
+        "--controller",
+        default="open-loop",
+        metavar="NAME|MODULE:FACTORY",
+        help=f"a built-in ({', '.join(builtin_controllers())}), or your own: FACTORY(system) "
+        "in MODULE returns a controller, obs -> δu (N, m) (default: %(default)s)",
+    )
     p.add_argument("--bank", choices=SPLITS, default="test")
     p.add_argument("--out", required=True, help="directory for the tables, plot and summary")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -465,7 +478,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_train)
 
-    p = sub.add_parser("eval", help="evaluate a run's best policy on a bank")
+    p = sub.add_parser(
+        "eval",
+        help="evaluate a run's best policy on a bank; tables, plot and summary go to "
+        "RUN/eval-BANK/ (perturbed: RUN/eval-BANK-perturbed-SPEC/)",
+    )
     p.add_argument("run", help="run directory written by cac train")
     p.add_argument("--bank", choices=SPLITS, default="test")
     p.add_argument(

@@ -10,6 +10,8 @@ A run directory holds::
     dynamics/          the learned model (model-based algorithms; ``cac fit-dynamics`` layout)
     sdc.pt             the state-dependent factorisation (SD-LQR)
     test/              the final evaluation on the test bank (tables, plot)
+    eval-BANK/         what ``cac eval`` wrote (tables, plot, summary.json); a perturbed plant
+                       gets ``eval-BANK-perturbed-SPEC/``, SPEC the canonical ``--perturb`` text
     summary.json       final figures: test MAUC mean and CI, inference time, budget, wall time
 
 The training loop (:mod:`cac.algos`) writes it; :mod:`cac.runs` reads it.
@@ -73,6 +75,15 @@ class RunPaths:
     def evaluation(self, bank: str) -> Path:
         """Where the tables and plot of an evaluation on ``bank`` go (``test/`` at the end)."""
         return self.root / bank
+
+    def command_evaluation(self, bank: str, perturbation: str = "") -> Path:
+        """Where ``cac eval`` writes an evaluation on ``bank`` under ``perturbation``.
+
+        ``eval-BANK/`` on the nominal plant (``perturbation`` empty), else
+        ``eval-BANK-perturbed-SPEC/``: never the ``test/`` that training wrote, and one folder
+        per perturbation.
+        """
+        return self.root / (f"eval-{bank}" + (f"-perturbed-{perturbation}" if perturbation else ""))
 
 
 def read_json(path: Path) -> Any:

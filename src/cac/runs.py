@@ -19,6 +19,7 @@ from cac.eval.banks import make_bank
 from cac.eval.controllers import Controller
 from cac.eval.perturb import Perturbation
 from cac.eval.scoring import score
+from cac.io import write_json
 from cac.rundir import RunPaths, read_json
 from cac.systems import make_system
 
@@ -55,24 +56,34 @@ def evaluate_run(
     """MAUC mean and 95% CI of a run's controller on ``bank``, and its inference time.
 
     With ``perturbation`` the plant (not the reference, not the controller's model) is
-    perturbed; see :mod:`cac.eval.perturb`. With ``write`` the tables and the tracking plot
-    go to ``run_dir/bank/``.
+    perturbed; see :mod:`cac.eval.perturb`. With ``write`` the tables, the tracking plot and
+    this summary (as ``summary.json``) go to ``run_dir/eval-BANK/`` (a perturbed plant:
+    ``eval-BANK-perturbed-SPEC/``, see :meth:`cac.rundir.RunPaths.command_evaluation`), which
+    the summary names as ``out``; the ``test/`` that training wrote is never touched.
     """
     run = RunPaths.of(run_dir)
     config = load_run_config(run_dir)
     system = make_system(config.system)
     controller = load_controller(run_dir, config)
-    return {
+    spec = perturbation.spec() if perturbation is not None else ""
+    out = run.command_evaluation(bank, spec) if write else None
+    summary = {
         **config.identity(),
         **score(
             system,
             controller,
             make_bank(system, bank),
             perturbation,
-            out=run.evaluation(bank) if write else None,
-            title=f"{config.system}: {config.algo}, seed {config.seed}",
+            out=out,
+            title=f"{config.system}: {config.algo}, seed {config.seed}"
+            + (f" ({spec})" if spec else ""),
         ),
+        "run": str(run_dir),
     }
+    if out is not None:
+        summary["out"] = str(out)
+        write_json(out / "summary.json", summary)
+    return summary
 
 
 RunIdentity = tuple[str, str, int, str, int]

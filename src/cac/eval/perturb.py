@@ -55,6 +55,27 @@ class Perturbation:
     def is_nominal(self) -> bool:
         return self.disturbance == 0 and not self.params and self.noise == 0 and self.delay == 0
 
+    def spec(self) -> str:
+        """The canonical ``--perturb`` text: :func:`parse_perturbation` of it perturbs as ``self``.
+
+        Only what changes the plant is named, in a fixed order (constants sorted), so two
+        spellings of one perturbation give one text; ``""`` when nominal. The seed is named
+        only where something random (a disturbance, noise) uses it.
+        """
+        if self.is_nominal:
+            return ""
+        items = []
+        if self.disturbance > 0:
+            items += [f"disturbance={self.disturbance!r}", f"kind={self.kind}"]
+        items += [f"{name}={factor!r}" for name, factor in sorted(self.params.items())]
+        if self.noise > 0:
+            items.append(f"noise={self.noise!r}")
+        if self.delay > 0:
+            items.append(f"delay={self.delay}")
+        if self.seed != 0 and (self.disturbance > 0 or self.noise > 0):
+            items.append(f"seed={self.seed}")
+        return ",".join(items)
+
 
 def parse_perturbation(text: str) -> Perturbation:
     """``"disturbance=0.1,kind=sinusoid,mass=1.2,noise=0.05,delay=2,seed=0"``.

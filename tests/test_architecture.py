@@ -8,7 +8,7 @@ import cac
 SRC = Path(cac.__file__).parent
 
 LAYERS = (
-    ("cac.io", "cac.checkpoints", "cac.runtime", "cac.rundir"),
+    ("cac.io", "cac.checkpoints", "cac.runtime", "cac.rundir", "cac.imports"),
     ("cac.systems",),
     ("cac.sim",),
     ("cac.eval",),

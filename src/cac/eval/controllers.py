@@ -7,18 +7,14 @@ feedforward u* is added once, by the simulator (SPEC §1).
 
 from __future__ import annotations
 
-import importlib
 import inspect
-import os
-import sys
 from collections.abc import Callable
-from functools import reduce
-from types import ModuleType
 from typing import Any, Protocol, runtime_checkable
 
 import torch
 from torch import Tensor
 
+from cac.imports import load_object
 from cac.sim.tracking import Observation
 from cac.systems.base import ControlAffineSystem
 
@@ -85,14 +81,8 @@ def load_factory(spec: str) -> ControllerFactory:
     ``python -m`` would: the ``cac`` console script does not put the current directory on the
     path, and a user's ``my_controller.py`` usually sits there.
     """
-    module_name, _, attr = spec.partition(":")
-    if not module_name or not attr:
-        raise ValueError(f"controller {spec!r}: name an outside controller as module:factory")
-    module = _import(spec, module_name)
-    try:
-        factory = reduce(getattr, attr.split("."), module)
-    except AttributeError:
-        raise ValueError(f"controller {spec!r}: module {module_name} has no {attr!r}") from None
+    factory = load_object(spec, "controller", "my_controller:make")
+    attr = spec.partition(":")[2]
     if not callable(factory):
         raise ValueError(
             f"controller {spec!r}: {attr} is of type {type(factory).__name__}, not a factory "
@@ -107,31 +97,6 @@ def load_factory(spec: str) -> ControllerFactory:
     except ValueError:
         pass  # no signature to inspect (a builtin): calling it will tell
     return factory
-
-
-def _import(spec: str, module_name: str) -> ModuleType:
-    try:
-        return _import_with_cwd(module_name)
-    except ImportError as e:
-        # A missing dependency of the module is named as it is; only the module itself is
-        # looked for on the path.
-        where = "; is it in the current directory or on PYTHONPATH?"
-        hint = where if e.name == module_name.split(".")[0] else ""
-        raise ValueError(f"controller {spec!r}: cannot import {module_name} ({e}){hint}") from None
-
-
-def _import_with_cwd(module_name: str) -> ModuleType:
-    try:
-        return importlib.import_module(module_name)
-    except ModuleNotFoundError as e:
-        cwd = os.getcwd()
-        missing_is_top = e.name == module_name.split(".")[0]
-        if not missing_is_top or "" in sys.path or cwd in sys.path:
-            raise
-        # Appended, not prepended: the current directory never shadows an installed package.
-        # It stays on the path so that the module's own later imports of its neighbours work.
-        sys.path.append(cwd)
-        return importlib.import_module(module_name)
 
 
 class CheckedController:

@@ -10,13 +10,11 @@ keeps the name as it was given, so a run of ``mymodule:MyRobot`` is reloaded in 
 from __future__ import annotations
 
 import dataclasses
-import importlib
-import os
 import re
-import sys
 
 import torch
 
+from cac.imports import load_object
 from cac.systems.base import ControlAffineSystem, SystemSpec
 
 _REGISTRY: dict[str, type[ControlAffineSystem]] = {}
@@ -105,30 +103,7 @@ def _check_functions(system: ControlAffineSystem, path: str, dtype: torch.dtype)
 
 def _import_class(name: str) -> type[ControlAffineSystem]:
     """Import the class of ``"module:Class"`` and register it."""
-    module_name, _, qualname = name.strip().partition(":")
-    if not module_name or not qualname:
-        raise ValueError(f"system {name!r}: name a class as module:Class, e.g. myrobot:MyRobot")
-    cwd = os.getcwd()
-    # The ``cac`` console script does not search the current directory, where a user's one-file
-    # robot usually lies; it is searched last so that it cannot shadow an installed module.
-    added = cwd not in sys.path
-    if added:
-        sys.path.append(cwd)
-    try:
-        module = importlib.import_module(module_name)
-    except Exception as e:
-        raise ValueError(
-            f"system {name!r}: cannot import {module_name!r} ({type(e).__name__}: {e}); "
-            "put it in the current directory or on PYTHONPATH"
-        ) from e
-    finally:
-        if added:
-            sys.path.remove(cwd)
-    obj: object = module
-    for part in qualname.split("."):
-        if not hasattr(obj, part):
-            raise ValueError(f"system {name!r}: module {module_name!r} has no {qualname!r}")
-        obj = getattr(obj, part)
+    obj = load_object(name, "system", "myrobot:MyRobot")
     if not (isinstance(obj, type) and issubclass(obj, ControlAffineSystem)):
         raise ValueError(f"system {name!r} is not a subclass of cac.systems.ControlAffineSystem")
     return register_system(obj)

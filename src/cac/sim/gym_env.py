@@ -1,5 +1,9 @@
 """Gymnasium adapters: one tracking task as ``gymnasium.Env`` and N of them as a ``VectorEnv``.
 
+The vector environment autoresets in gymnasium's SAME_STEP mode (the default) or NEXT_STEP mode
+(``gym.make_vec(id, num_envs, vectorization_mode="vector_entry_point", autoreset_mode=...)``),
+the one gymnasium's vector observation wrappers need.
+
 Observations are a ``Dict`` of the named fields (x, x_ref, u_ref, t) at the same step index;
 actions are δu, and the environment applies u = clip_U(u* + δu). Registered ids:
 ``cac/Car-v0``, ``cac/PVTOL-v0``, ``cac/NeuralLander-v0``, ``cac/Quadrotor-v0``,
@@ -16,8 +20,9 @@ import torch
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
+from torch import Tensor
 
-from cac.sim.tracking import MAX_SEED, Observation, TrackingEnv
+from cac.sim.tracking import MAX_SEED, Observation, SimState, TrackingEnv
 from cac.systems import ControlAffineSystem, make_system
 
 
@@ -101,19 +106,56 @@ class TrackingGymEnv(gym.Env):
         return self._single(out.obs), float(out.reward[0]), terminated, truncated, info
 
 
-class TrackingVectorEnv(VectorEnv):
-    """N tracking environments as one batch, auto-resetting in the same step.
+AUTORESET_MODES = (AutoresetMode.SAME_STEP, AutoresetMode.NEXT_STEP)
+"""The gymnasium autoreset modes :class:`TrackingVectorEnv` offers."""
 
-    ``infos["final_obs"]`` holds the observation each environment reached before a reset and
-    ``infos["_final_obs"]`` marks the environments that were reset.
+
+def _autoreset_mode(mode: str | AutoresetMode) -> AutoresetMode:
+    """``mode`` as an :class:`AutoresetMode`, or a ValueError naming the modes offered."""
+    choices = ", ".join(m.value for m in AUTORESET_MODES)
+    try:
+        parsed = AutoresetMode(mode)
+    except ValueError:
+        raise ValueError(f"autoreset_mode must be one of {choices}, got {mode!r}") from None
+    if parsed not in AUTORESET_MODES:
+        raise ValueError(f"autoreset_mode must be one of {choices}, got {parsed.value!r}")
+    return parsed
+
+
+class TrackingVectorEnv(VectorEnv):
+    """N tracking environments as one batch, in either of gymnasium's autoreset modes.
+
+    ``autoreset_mode`` (``gym.make_vec(..., autoreset_mode=...)`` passes it on) follows
+    https://farama.org/Vector-Autoreset-Mode and is advertised in ``metadata["autoreset_mode"]``:
+
+    - ``SAME_STEP`` (the default): a finished environment starts its next episode in the step
+      that ended the last one. ``infos["final_obs"]`` holds the observation each environment
+      reached before a reset and ``infos["_final_obs"]`` marks the environments that were reset.
+    - ``NEXT_STEP``: the step that ends an episode returns its last observation; the next step
+      ignores that environment's action and returns the first observation of its new episode,
+      with reward 0 and neither terminated nor truncated. gymnasium's vector observation
+      wrappers (``FlattenObservation``, ``NormalizeObservation``) accept only this mode.
+
+    Both modes step the same simulator (:class:`cac.sim.tracking.TrackingEnv`, which resets in
+    the same step), so one environment's episodes are the same in both, unless a new episode
+    could end in its very first step (NEXT_STEP then draws one start that it never uses).
     """
 
     # gymnasium declares metadata a plain attribute, which a ClassVar may not override.
     metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP}  # noqa: RUF012
 
     def __init__(
-        self, num_envs: int = 1, system: str | ControlAffineSystem = "car", **kwargs: Any
+        self,
+        num_envs: int = 1,
+        system: str | ControlAffineSystem = "car",
+        *,
+        autoreset_mode: str | AutoresetMode = AutoresetMode.SAME_STEP,
+        **kwargs: Any,
     ) -> None:
+        if "autoreset" in kwargs:
+            raise TypeError("TrackingVectorEnv always resets; choose how with autoreset_mode")
+        self.autoreset_mode = _autoreset_mode(autoreset_mode)
+        self.metadata = {"autoreset_mode": self.autoreset_mode}
         self.system = _as_system(system)
         self.num_envs = num_envs
         self.single_observation_space = observation_space(self.system)
@@ -121,6 +163,8 @@ class TrackingVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self._env = TrackingEnv(self.system, num_envs, **kwargs)
+        self._resetting = np.zeros(num_envs, dtype=bool)
+        """NEXT_STEP: the environments whose next step is their reset."""
 
     def reset(
         self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
@@ -130,12 +174,16 @@ class TrackingVectorEnv(VectorEnv):
         super().reset(seed=seed)
         if seed is None and self._env.state is None:
             seed = int(self.np_random.integers(0, MAX_SEED))
+        self._resetting[:] = False
         return _to_numpy(self._env.reset(seed)), {}
 
     def step(
         self, actions: np.ndarray
     ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        out = self._env.step(torch.as_tensor(np.asarray(actions, dtype=np.float32)))
+        delta_u = torch.as_tensor(np.asarray(actions, dtype=np.float32))
+        if self.autoreset_mode is AutoresetMode.NEXT_STEP:
+            return self._step_next(delta_u)
+        out = self._env.step(delta_u)
         done = (out.terminated | out.truncated).numpy()
         infos = {"final_obs": _to_numpy(out.final_obs), "_final_obs": done}
         return (
@@ -145,3 +193,60 @@ class TrackingVectorEnv(VectorEnv):
             out.truncated.numpy(),
             infos,
         )
+
+    def _step_next(
+        self, delta_u: Tensor
+    ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """One NEXT_STEP step over the simulator, which already reset the finished environments.
+
+        Those stand at the start of their new episode since the step that ended the last one;
+        the batch steps them too (with δu = 0: their action is ignored, and may be anything),
+        and their rows are then put back, so their first action acts on the first observation.
+        """
+        held = torch.from_numpy(self._resetting.copy())
+        holding = bool(held.any())
+        if holding:
+            # A wrong shape is left for the simulator to name; an ignored action may be NaN.
+            if delta_u.shape == (self.num_envs, self.system.m):
+                delta_u = delta_u.masked_fill(held[:, None], 0.0)
+            assert self._env.state is not None  # a reset came before the step that ended one
+            state0, obs0 = self._env.state, self._env.observation()
+        out = self._env.step(delta_u)
+        obs, reward = out.final_obs, out.reward
+        terminated, truncated = out.terminated, out.truncated
+        if holding:
+            obs = self._put_back(held, state0, obs0, obs)
+            reward = reward.masked_fill(held, 0.0)
+            terminated, truncated = terminated & ~held, truncated & ~held
+        self._resetting = (terminated | truncated).numpy()
+        return (
+            _to_numpy(obs),
+            reward.numpy().astype(np.float32),
+            terminated.numpy(),
+            truncated.numpy(),
+            {},
+        )
+
+    def _put_back(
+        self, held: Tensor, state0: SimState, obs0: Observation, obs: Observation
+    ) -> Observation:
+        """Undo the step in the ``held`` rows of the simulator and of ``obs``, the step's result.
+
+        A held environment that happens to end in the discarded step has drawn a start it never
+        uses; starts are independent draws, so the law of the episodes is unchanged.
+        """
+        env = self._env
+        assert env.state is not None  # the simulator has just stepped
+        env.state = SimState(*(_rows(held, *pair) for pair in zip(state0, env.state, strict=True)))
+        # The simulator's observation is its own (TrackingEnv has no setter, and load_state_dict
+        # would rebuild the reference bank every step); this adapter of the same package puts
+        # it back together with the state.
+        env._obs = Observation(
+            *(_rows(held, *pair) for pair in zip(obs0, env.observation(), strict=True))
+        )
+        return Observation(*(_rows(held, *pair) for pair in zip(obs0, obs, strict=True)))
+
+
+def _rows(mask: Tensor, where_true: Tensor, where_false: Tensor) -> Tensor:
+    """Rows of ``where_true`` where ``mask``: (N,) is set, else of ``where_false``: (N, …)."""
+    return torch.where(mask.view(-1, *(1,) * (where_true.dim() - 1)), where_true, where_false)

@@ -16,7 +16,7 @@ LAYERS = (
     ("cac.rl", "cac.control"),
     ("cac.algos",),
     ("cac.runs",),
-    ("cac.experiments", "cac.deploy"),
+    ("cac.experiments", "cac.deploy", "cac.integrations"),
     ("cac.ros2",),
     ("cac.cli",),
 )

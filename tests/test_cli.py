@@ -210,7 +210,7 @@ def test_every_config_field_is_described():
     by_key = {f.key: f for f in fields}
     assert by_key["ppo.num_envs"].description == "Environments stepped together (N)."
     assert by_key["ppo.actor_hidden"].type == "tuple[int, ...]"
-    assert by_key["cac.ccm.pd_form"].type == "random|eigen"
+    assert by_key["cac.ccm.pd_form"].type == "random|eigen|max|c3m"
     assert by_key["algo"].description == "A registered algorithm (cac.algos.registry)."
 
 

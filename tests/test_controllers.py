@@ -82,13 +82,13 @@ def test_a_module_in_the_current_directory_is_found_off_the_path(tmp_path, monke
 
 
 BAD = {
-    "missing_attr": ("", "module bad_mod has no 'make'"),
+    "missing_attr": ("", "module 'bad_mod' has no 'make'"),
     "not_callable": ("make = 3", "make is of type int, not a factory"),
     "no_argument": ("def make():\n    pass", "the factory must take one argument, the system"),
     "returns_none": ("def make(system):\n    return None", "returned NoneType, not a controller"),
     "wrong_shape": (
         "def make(system):\n    return lambda obs: torch.zeros(obs.x.shape[0], 3)",
-        "returned δu of shape (100, 3); expected (100, 2)",
+        "returned δu of shape (1000, 3); expected (1000, 2)",
     ),
     "wrong_dtype": (
         "def make(system):\n"
@@ -129,7 +129,7 @@ def test_a_wrong_outside_controller_is_a_one_line_error_naming_it(
 @pytest.mark.parametrize(
     ("spec", "message"),
     [
-        ("no_such_module_xyz:make", "cannot import no_such_module_xyz"),
+        ("no_such_module_xyz:make", "cannot import 'no_such_module_xyz'"),
         ("nomodule:", "name an outside controller as module:factory"),
         (":make", "name an outside controller as module:factory"),
     ],

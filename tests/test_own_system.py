@@ -59,7 +59,8 @@ def test_module_class_name_imports_checks_and_registers(own_robot):
     )
     assert make_system("myrobot").params.mass == 0.5  # registered under its SPEC.name
     assert make_system(NAME, mass=1.0).params.mass == 1.0
-    assert str(own_robot) not in sys.path  # the current directory was searched, not added
+    # The current directory was searched last: appended, so it never shadows an installed module.
+    assert sys.path[-1] == str(own_robot)
     x = torch.tensor([[0.0, 0.0, 1.0, -2.0]], dtype=torch.float64)
     torch.testing.assert_close(robot.f(x), torch.tensor([[1.0, -2.0, -0.4, 0.8]]).double())
     u = torch.tensor([[0.5, 0.0]], dtype=torch.float64)

@@ -17,27 +17,28 @@ from types import ModuleType
 from typing import Any
 
 
-def split_spec(spec: str, what: str, example: str) -> tuple[str, str]:
-    """``("module", "attr")`` of ``spec``; an error naming ``what`` if it is not of that form."""
+def split_spec(spec: str, what: str, form: str) -> tuple[str, str]:
+    """``("module", "attr")`` of ``spec``; an error naming ``what`` and the expected ``form``
+    (e.g. "a class as module:Class") if it is not of that form."""
     module_name, _, attr = spec.strip().partition(":")
     if not module_name or not attr:
-        raise ValueError(f"{what} {spec!r}: name it as module:attr, e.g. {example}")
+        raise ValueError(f"{what} {spec!r}: name {form}")
     return module_name, attr
 
 
-def load_object(spec: str, what: str, example: str) -> Any:
+def load_object(spec: str, what: str, form: str) -> Any:
     """The object ``spec`` = ``"module:attr"`` names (``attr`` may be dotted: ``Cls.make``).
 
     Errors are one line naming ``what`` and ``spec``: a module that cannot be imported (with a
     hint about the current directory when the module itself is missing, not one of its own
     imports), or a missing attribute.
     """
-    module_name, attr = split_spec(spec, what, example)
+    module_name, attr = split_spec(spec, what, form)
     module = _import(spec, module_name, what)
     try:
         return reduce(getattr, attr.split("."), module)
     except AttributeError:
-        raise ValueError(f"{what} {spec!r}: module {module_name} has no {attr!r}") from None
+        raise ValueError(f"{what} {spec!r}: module {module_name!r} has no {attr!r}") from None
 
 
 def _import(spec: str, module_name: str, what: str) -> ModuleType:
@@ -46,7 +47,7 @@ def _import(spec: str, module_name: str, what: str) -> ModuleType:
     except ImportError as e:
         where = "; is it in the current directory or on PYTHONPATH?"
         hint = where if e.name == module_name.split(".")[0] else ""
-        raise ValueError(f"{what} {spec!r}: cannot import {module_name} ({e}){hint}") from None
+        raise ValueError(f"{what} {spec!r}: cannot import {module_name!r} ({e}){hint}") from None
     except Exception as e:  # the module itself failed while it was being imported
         raise ValueError(
             f"{what} {spec!r}: importing {module_name} failed ({type(e).__name__}: {e})"

@@ -81,7 +81,7 @@ def load_factory(spec: str) -> ControllerFactory:
     ``python -m`` would: the ``cac`` console script does not put the current directory on the
     path, and a user's ``my_controller.py`` usually sits there.
     """
-    factory = load_object(spec, "controller", "my_controller:make")
+    factory = load_object(spec, "controller", "an outside controller as module:factory")
     attr = spec.partition(":")[2]
     if not callable(factory):
         raise ValueError(

@@ -103,7 +103,7 @@ def _check_functions(system: ControlAffineSystem, path: str, dtype: torch.dtype)
 
 def _import_class(name: str) -> type[ControlAffineSystem]:
     """Import the class of ``"module:Class"`` and register it."""
-    obj = load_object(name, "system", "myrobot:MyRobot")
+    obj = load_object(name, "system", "a class as module:Class, e.g. myrobot:MyRobot")
     if not (isinstance(obj, type) and issubclass(obj, ControlAffineSystem)):
         raise ValueError(f"system {name!r} is not a subclass of cac.systems.ControlAffineSystem")
     return register_system(obj)

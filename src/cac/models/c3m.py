@@ -2,8 +2,8 @@
 
 w₁: (x, x*) → R^{c×n} and w₂: (x, x*) → R^{m×c} are MLPs over the box-normalised states; e is
 the tracking error scaled by Xₑ (angles wrapped) and δu is scaled by U's half-width. The same
-:meth:`mean` / :meth:`std` interface as the PPO actor lets the shared rollout collector drive it
-(with a fixed exploration std).
+:class:`~cac.models.policy.FeedbackPolicy` interface (``mean`` / ``std``) as the PPO actor lets
+the shared rollout collector drive it (with a fixed exploration std).
 """
 
 from __future__ import annotations

@@ -14,7 +14,9 @@ docstring so that mkdocs renders it as intended:
 - a run of ``>>>`` lines and their output becomes a ``pycon`` code block (Markdown would read
   ``>>>`` as nested quotes);
 - a paragraph ending in ``::`` before an indented block ends in ``:`` (the indented block is
-  already Markdown's code block).
+  already Markdown's code block);
+- the star of a symbol (x*, u*ₖ) is escaped, since Markdown would read two of them in one
+  paragraph as emphasis; ``*word*`` stays emphasis.
 
 Loaded by ``mkdocs.yml`` (``extensions: [docs/sphinx_roles.py:SphinxRoles]``).
 """
@@ -33,6 +35,13 @@ ROLE = re.compile(
 )
 CALLABLE_ROLES = ("func", "meth")
 LITERAL_BLOCK = re.compile(r"::\n(?=\n[ \t])")
+# *emphasis*: opened after a non-word character (nor a letter's combining accent), closed
+# before one.
+EMPHASIS = re.compile(r"(?<![\w\u0300-\u036f*\\])\*(?![\s*]).*?(?<![\s*\\])\*(?![\w*])")
+CODE_SPAN = re.compile(r"(`+).*?\1")
+# A star after a letter, or after a letter's combining accent (x̃*), marks a symbol.
+SYMBOL_STAR = re.compile(r"(?<=[\w\u0300-\u036f])\*(?!\*)")
+KEPT = re.compile(f"{CODE_SPAN.pattern}|{EMPHASIS.pattern}")
 
 
 def role_to_crossref(role: str, body: str, resolve: Callable[[str], str]) -> str:
@@ -69,11 +78,31 @@ def fence_doctests(text: str) -> str:
     return "\n".join(out)
 
 
+def _escape_line(line: str) -> str:
+    out, pos = [], 0
+    for kept in KEPT.finditer(line):
+        out += [SYMBOL_STAR.sub(r"\\*", line[pos : kept.start()]), kept.group()]
+        pos = kept.end()
+    return "".join([*out, SYMBOL_STAR.sub(r"\\*", line[pos:])])
+
+
+def escape_symbol_stars(text: str) -> str:
+    """Escape the star of x*, u*ₖ in prose, leaving code, code blocks and ``*emphasis*``."""
+    out: list[str] = []
+    in_fence = False
+    for line in text.split("\n"):
+        fence_line = line.lstrip().startswith("```")
+        in_fence ^= fence_line
+        code = in_fence or fence_line or line.startswith("    ")
+        out.append(line if code else _escape_line(line))
+    return "\n".join(out)
+
+
 def to_markdown(docstring: str, resolve: Callable[[str], str] = str) -> str:
     """The Markdown that mkdocstrings renders for the reST-flavoured ``docstring``."""
     text = ROLE.sub(lambda m: role_to_crossref(m["role"], m["body"], resolve), docstring)
     text = LITERAL_BLOCK.sub(":\n", text)
-    return fence_doctests(text)
+    return escape_symbol_stars(fence_doctests(text))
 
 
 def _objects(obj: griffe.Object) -> Iterator[griffe.Object]:

@@ -129,3 +129,40 @@ def test_the_systems_page_lists_every_module_and_function_of_cac_systems():
     modules = {p.stem for p in (PACKAGE / "systems").glob("*.py")} - {"__init__"}
     missing = sorted({n for n in functions | modules if not n.startswith("_")} - listed)
     assert not missing, f"docs/api/systems.md does not list {', '.join(missing)}"
+
+
+@pytest.fixture
+def roles(monkeypatch: pytest.MonkeyPatch) -> ModuleType:
+    """docs/sphinx_roles.py, the build's griffe extension (needs the docs extra)."""
+    pytest.importorskip("griffe")
+    monkeypatch.syspath_prepend(str(DOCS))
+    return importlib.import_module("sphinx_roles")
+
+
+def test_sphinx_roles_become_crossrefs_resolved_by_the_scope(roles):
+    def resolve(target: str) -> str:
+        return {"f": "cac.systems.base.ControlAffineSystem.f"}.get(target, target)
+
+    text = (
+        ":class:`~cac.eval.controllers.Controller`, :meth:`f`, :mod:`cac.runs`, "
+        ":func:`the score <cac.eval.scoring.score>`, :class:`!Gone`"
+    )
+    assert roles.to_markdown(text, resolve) == (
+        "[`Controller`][cac.eval.controllers.Controller], "
+        "[`f()`][cac.systems.base.ControlAffineSystem.f], [`cac.runs`][cac.runs], "
+        "[`the score`][cac.eval.scoring.score], `Gone`"
+    )
+
+
+def test_doctests_and_literal_blocks_become_code_blocks(roles):
+    text = "Use::\n\n    cac train\n\n>>> 1 + 1\n2\n\nafter"
+    assert roles.to_markdown(text) == (
+        "Use:\n\n    cac train\n\n```pycon\n>>> 1 + 1\n2\n```\n\nafter"
+    )
+
+
+def test_symbol_stars_are_escaped_and_emphasis_kept(roles):
+    text = "(x, x*, u*ₖ, x̃*) → the *applied* u, ``u*`` in code\n    x* in a code block"
+    assert roles.to_markdown(text) == (
+        "(x, x\\*, u\\*ₖ, x̃\\*) → the *applied* u, ``u*`` in code\n    x* in a code block"
+    )

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 
 import pandas as pd
@@ -174,3 +175,76 @@ def test_fixed_metric_method_has_cacs_reward_shape_and_no_cmg(tmp_path, capsys):
     # r = 1/(1 + s‖δx‖²) with s = 2: 1/(1 + 0.5) and 1/(1 + 6).
     torch.testing.assert_close(reward, torch.tensor([1 / 1.5, 1 / 7.0]))
     trainer.close()
+
+
+def _cac(tmp_path, name, **overrides):
+    config = preset_config("cac", "car", "smoke", seed=1, **overrides)
+    trainer = Trainer(config, tmp_path / name, progress=False, log=lambda m: None)
+    return trainer, trainer.algorithm
+
+
+def test_normalised_reward_is_scale_free(tmp_path):
+    _, cac = _cac(tmp_path, "a", **{"cac.reward_metric": "normalised"})
+    x = torch.rand(6, 4) * 2 - 1
+    error = 0.3 * torch.randn(6, 4, generator=torch.Generator().manual_seed(0))
+    reward = cac.reward()
+    before = reward(x, error)
+    # Multiplying the CMG's output Ŵ by 3 scales W by ~9 and M by ~1/9; the reward stays.
+    with torch.no_grad():
+        cac.cmg.mean_head.weight.mul_(3.0)
+        cac.cmg.mean_head.bias.mul_(3.0)
+    cac.cmg.config = dataclasses.replace(cac.cmg.config, w_lb=cac.cmg.config.w_lb * 9.0)
+    torch.testing.assert_close(reward(x, error), before, rtol=1e-4, atol=1e-6)
+    M = cac.reward_metric(x)
+    traces = torch.diagonal(M, dim1=-2, dim2=-1).sum(-1)
+    torch.testing.assert_close(traces, torch.full((6,), 4 * 5.0))
+
+
+def test_distance_form_is_the_unsquared_riemannian_distance(tmp_path):
+    from cac.sim.rewards import metric_reward_from
+
+    M = torch.diag(torch.tensor([4.0, 1.0])).expand(2, 2, 2)
+    error = torch.tensor([[1.0, 0.0], [0.0, 3.0]])
+    # δxᵀMδx = 4 and 9: squared 1/(1 + 4), 1/(1 + 9); distance 1/(1 + 2), 1/(1 + 3).
+    torch.testing.assert_close(metric_reward_from(error, M), torch.tensor([0.2, 0.1]))
+    torch.testing.assert_close(
+        metric_reward_from(error, M, "distance"), torch.tensor([1 / 3, 0.25])
+    )
+    with pytest.raises(ValueError, match=r"cac\.reward_form must be one of squared, distance"):
+        preset_config("cac", "car", "smoke", **{"cac.reward_form": "cubic"})
+
+
+def test_sampled_metric_reward_is_reproducible_and_lets_the_entropy_act(tmp_path):
+    options = {"cac.metric_sample": "phase"}
+    _, cac = _cac(tmp_path, "a", **options)
+    x = torch.rand(5, 4) * 2 - 1
+    error = 0.3 * torch.randn(5, 4, generator=torch.Generator().manual_seed(1))
+    generator = torch.Generator().manual_seed(7)
+    noise_1, _ = cac.cmg.field_sample(generator)
+    noise_2, _ = cac.cmg.field_sample(generator)
+    cac.reward_noise = noise_1
+    first = cac.reward()(x, error)
+    cac.reward_noise = noise_2
+    assert not torch.allclose(first, cac.reward()(x, error))  # samples differ
+    again, _ = cac.cmg.field_sample(torch.Generator().manual_seed(7))
+    torch.testing.assert_close(again, noise_1)  # ... and come from the generator
+    # With a sampled metric the CMG's spread reaches the reward, so the entropy term changes
+    # what the policy is trained on (smoke-level: the rewards of the two runs differ).
+    with_entropy, _ = _cac(tmp_path, "b", **options)
+    without, _ = _cac(tmp_path, "c", **options, **{"cac.cmg_entropy": False})
+    with_entropy.train()
+    without.train()
+    a = pd.read_csv(tmp_path / "b" / "metrics.csv")["reward_mean"]
+    b = pd.read_csv(tmp_path / "c" / "metrics.csv")["reward_mean"]
+    assert not a.equals(b)
+
+
+def test_sampled_metric_run_resumes_exactly(tmp_path):
+    options = {"cac.metric_sample": "phase", "cac.reward_form": "distance"}
+    whole, _ = _cac(tmp_path, "whole", **options)
+    whole.train()
+    part, _ = _cac(tmp_path, "part", **options)
+    part.train(max_updates=4)
+    config = preset_config("cac", "car", "smoke", seed=1, **options)
+    Trainer(config, tmp_path / "part", resume=True, progress=False, log=lambda m: None).train()
+    pd.testing.assert_frame_equal(_metrics(tmp_path / "whole"), _metrics(tmp_path / "part"))

@@ -7,20 +7,27 @@ now frozen, metric and PPO updates the policy with the CMG frozen.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import torch
+from torch import Tensor
 
 from cac.algos.base import Generators
 from cac.algos.config import TrainConfig
 from cac.algos.ppo import PPOAlgorithm
 from cac.certificates.ccm import closed_loop
 from cac.certificates.losses import ccm_loss
-from cac.certificates.metric import MetricGenerator, save_metric
+from cac.certificates.metric import MetricGenerator, metric_inverse, save_metric
 from cac.rl.ppo import flatten
 from cac.rl.storage import Rollout
 from cac.rundir import RunPaths
-from cac.sim.rewards import MetricReward, RewardFn, metric_reward_from
+from cac.sim.rewards import (
+    MetricReward,
+    RewardFn,
+    RewardForm,
+    metric_reward_from,
+    normalise_trace,
+)
 from cac.systems.base import ControlAffineSystem
 
 
@@ -39,9 +46,24 @@ class CACAlgorithm(PPOAlgorithm):
         """CMG gradient steps so far."""
         self.cmg_samples = 0
         """States those steps saw, counted with repetition."""
+        self.reward_noise: Tensor | None = None
+        """ξ of the metric field the reward uses this phase (``metric_sample = "phase"``)."""
+
+    def reward_metric(self, x: Tensor) -> Tensor:
+        """The M of the reward at x: (N, n) → (N, n, n): the CMG's mean or this phase's sampled
+        field, normalised to trace n·s where so configured; no gradient."""
+        c = self.config.cac
+        with torch.no_grad():
+            if self.reward_noise is None:
+                M = self.cmg.M(x)
+            else:
+                M = metric_inverse(self.cmg.field_with(self.reward_noise)(x))
+            if c.reward_metric == "normalised":
+                M = normalise_trace(M, self.system.n * c.metric_scale)
+        return M
 
     def reward(self) -> RewardFn:
-        return MetricReward(self.cmg.M)
+        return MetricReward(self.reward_metric, cast(RewardForm, self.config.cac.reward_form))
 
     def prepare(self, rollout: Rollout, iteration: int) -> tuple[Rollout, dict[str, float]]:
         c = self.config.cac
@@ -50,6 +72,8 @@ class CACAlgorithm(PPOAlgorithm):
         steps = c.cmg_steps + (c.cmg_warmup_steps if iteration == 0 else 0)
         parts = self._cmg_phase(rollout, steps)
         parts.update(self.summary())
+        if c.metric_sample == "phase":
+            self.reward_noise, _ = self.cmg.field_sample(self.generators["cmg"])
         return self._relabel(rollout), parts
 
     def _cmg_phase(self, rollout: Rollout, steps: int) -> dict[str, float]:
@@ -63,8 +87,7 @@ class CACAlgorithm(PPOAlgorithm):
             x, x_ref, u_ref, t = (f[idx] for f in obs)
             loop = closed_loop(learned, x, x_ref, u_ref, self.policy.mean, t).detached()
             error = self.system.state_error(x, x_ref)
-            with torch.no_grad():
-                M_reward = self.cmg.M(x)
+            M_reward = self.reward_metric(x)
             loss = ccm_loss(
                 self.cmg.sampler(x, generator),
                 loop,
@@ -75,6 +98,7 @@ class CACAlgorithm(PPOAlgorithm):
                 M_reward=M_reward,
                 generator=generator,
                 driftless=self.system.spec.driftless,
+                reward_form=cast(RewardForm, c.reward_form),
             )
             if not torch.isfinite(loss.total):
                 raise RuntimeError("the CMG loss became non-finite; lower cac.cmg_lr")
@@ -92,8 +116,8 @@ class CACAlgorithm(PPOAlgorithm):
         """Rewards of ``rollout`` under the current (just updated, now frozen) metric."""
         final = flatten(rollout.final_obs)
         error = self.system.state_error(final.x, final.x_ref)
-        with torch.no_grad():
-            rewards = metric_reward_from(error, self.cmg.M(final.x))
+        form = cast(RewardForm, self.config.cac.reward_form)
+        rewards = metric_reward_from(error, self.reward_metric(final.x), form)
         return rollout._replace(rewards=rewards.reshape(rollout.rewards.shape))
 
     def summary(self) -> dict[str, Any]:
@@ -105,6 +129,7 @@ class CACAlgorithm(PPOAlgorithm):
             "cmg": self.cmg.state_dict(),
             "cmg_optimiser": self.cmg_optimiser.state_dict(),
             "cmg_counts": self.summary(),
+            "reward_noise": self.reward_noise,
         }
 
     def load_state_dict(self, payload: dict[str, Any]) -> None:
@@ -113,6 +138,7 @@ class CACAlgorithm(PPOAlgorithm):
         self.cmg_optimiser.load_state_dict(payload["cmg_optimiser"])
         counts = payload["cmg_counts"]
         self.cmg_steps, self.cmg_samples = int(counts["cmg_steps"]), int(counts["cmg_samples"])
+        self.reward_noise = payload["reward_noise"]
 
     def save_best(self, run: RunPaths, extra: dict[str, Any]) -> None:
         super().save_best(run, extra)

@@ -43,8 +43,16 @@ class CACConfig:
     cmg_entropy: bool = True
     """The reward-conditioned CMG entropy term; False is the paper's ablation."""
     metric_scale: float = 5.0
-    """s: the metric of ``cac-fixed-metric`` is M = s·I, of trace n·s, the trace SPEC §13.1
-    normalises the CMG metric to (s = 5 was good on the Car)."""
+    """s: the metric of ``cac-fixed-metric`` is M = s·I, of trace n·s, the trace the reward's
+    metric is normalised to with ``reward_metric = "normalised"`` (s = 5 was good on the Car)."""
+    reward_metric: str = "raw"
+    """The M of Eq. (10): ``raw`` (the CMG's M = W⁻¹, whose scale Eq. 3–5 leave free, so the
+    bounds on W set it) or ``normalised`` (M̄ = M·n·s / tr M, SPEC §13.1)."""
+    reward_form: str = "squared"
+    """``squared``: r = 1/(1 + δxᵀMδx) (Eq. 10); ``distance``: r = 1/(1 + √(δxᵀMδx))."""
+    metric_sample: str = "mean"
+    """The metric of the reward: ``mean`` (the CMG's mean, so the CMG entropy never reaches the
+    policy) or ``phase`` (one metric field M ~ M_χ drawn after every CMG phase, Eq. 10)."""
 
     def __post_init__(self) -> None:
         if not self.cmg_lr > 0:
@@ -52,6 +60,15 @@ class CACConfig:
         for name in ("cmg_batch", "ppo_updates_per_cmg", "cmg_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"cac.{name} must be at least 1, got {getattr(self, name)}")
+        for name, choices in (
+            ("reward_metric", ("raw", "normalised")),
+            ("reward_form", ("squared", "distance")),
+            ("metric_sample", ("mean", "phase")),
+        ):
+            if getattr(self, name) not in choices:
+                raise ValueError(
+                    f"cac.{name} must be one of {', '.join(choices)}, got {getattr(self, name)!r}"
+                )
         if not self.metric_scale > 0:
             raise ValueError(f"cac.metric_scale must be positive, got {self.metric_scale}")
         if self.cmg_warmup_steps < 0:

@@ -10,7 +10,7 @@ from torch import Tensor
 
 from cac.certificates.ccm import ClosedLoop, Residuals, ccm_residuals
 from cac.certificates.metric import MetricFn
-from cac.sim.rewards import metric_reward_from
+from cac.sim.rewards import RewardForm, metric_reward_from
 
 PDForm = Literal["random", "eigen", "max", "c3m"]
 PD_FORMS = ("random", "eigen", "max", "c3m")
@@ -99,6 +99,7 @@ def ccm_loss(
     M_reward: Tensor | None = None,
     generator: torch.Generator | None = None,
     driftless: bool = False,
+    reward_form: RewardForm = "squared",
 ) -> CCMLoss:
     """Eq. (9): L_PD(−C_M) + L_PD(−C_W1) + Σⱼ‖C_W2ʲ‖_F + L_PD(w_ub·I − W) − α(r)·H.
 
@@ -128,7 +129,7 @@ def ccm_loss(
         if M_reward is None:
             raise ValueError("the entropy term needs M_reward for α(r)")
         with torch.no_grad():
-            alpha = config.beta_M * torch.exp(-metric_reward_from(error, M_reward))
+            alpha = config.beta_M * torch.exp(-metric_reward_from(error, M_reward, reward_form))
         total = total - alpha * entropy
         parts["entropy"] = entropy
     means = {name: value.mean() for name, value in parts.items()}

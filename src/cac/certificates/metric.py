@@ -125,6 +125,28 @@ class MetricGenerator(nn.Module):
 
         return sample
 
+    def field_sample(self, generator: torch.Generator | None = None) -> tuple[Tensor, MetricFn]:
+        """One sampled metric field W(x) = W_from(μ(x) + σ(x)∘ξ) with a single ξ: (n, n) shared
+        by every x (a whole metric drawn from M_χ, for a freeze phase of the reward).
+
+        Returns ξ (to checkpoint) and the field; a deterministic CMG gives zeros and :meth:`W`.
+        """
+        noise = torch.randn(self.n, self.n, generator=generator)
+        if self.log_std_head is None:
+            return torch.zeros_like(noise), self.W
+        return noise, self.field_with(noise)
+
+    def field_with(self, noise: Tensor) -> MetricFn:
+        """The metric field of a given ξ: (n, n) (see :meth:`field_sample`)."""
+
+        def field(x: Tensor) -> Tensor:
+            mean, log_std = self.distribution(x)
+            if log_std is None:
+                return self.W_from(mean)
+            return self.W_from(mean + log_std.exp() * noise.to(x))
+
+        return field
+
     def entropy(self, x: Tensor) -> Tensor:
         """Differential entropy H of the Gaussian over Ŵ: (N, n) → (N,); zero if deterministic."""
         _, log_std = self.distribution(x)

@@ -483,11 +483,27 @@ def _train_description() -> str:
     return f"{intro}\n\n{(presets.__doc__ or '').replace('``', '').strip()}"
 
 
+def _add_config_options(
+    p: argparse.ArgumentParser, system_help: str, set_help: str, system_required: bool
+) -> None:
+    """The options that resolve a run's config, shared by ``cac train`` and ``cac config``."""
+    from cac.algos.presets import PRESETS
+    from cac.algos.registry import algorithm_names
+
+    if system_required:
+        p.add_argument("--system", required=True, help=system_help)
+    else:
+        p.add_argument("--system", default="car", help=system_help)
+    p.add_argument("--algo", choices=algorithm_names(), default="cac", help="algorithm")
+    p.add_argument("--preset", choices=PRESETS, default="quick", help="budget and batch shape")
+    p.add_argument("--seed", type=_seed, default=0, help="random seed, a non-negative integer")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from cac import __version__
     from cac.algos.methods import METHODS
     from cac.algos.presets import PRESETS
-    from cac.algos.registry import algorithm_names
     from cac.experiments.sweep import BACKENDS
     from cac.sim.references import TURTLEBOT_PATTERNS
 
@@ -571,17 +587,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Print the config that `cac train` runs with the same options (its "
         "config.json):\nevery key as --set names it, its value, its type and what it means.",
     )
-    p.add_argument("--system", default="car", help=system_help)
-    p.add_argument("--algo", choices=algorithm_names(), default="cac", help="algorithm")
-    p.add_argument("--preset", choices=PRESETS, default="quick", help="preset (see cac train -h)")
-    p.add_argument("--seed", type=_seed, default=0, help=seed_help)
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help=set_help,
-    )
+    _add_config_options(p, system_help, set_help, system_required=False)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_config)
 
@@ -590,23 +596,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="train any registered algorithm; resumable run directory",
         description=_train_description(),
     )
-    p.add_argument("--system", required=True, help=system_help)
-    p.add_argument("--algo", choices=algorithm_names(), default="cac", help="algorithm")
-    p.add_argument("--preset", choices=PRESETS, default="quick", help="budget and batch shape")
-    p.add_argument("--seed", type=_seed, default=0, help=seed_help)
+    _add_config_options(p, system_help, set_help, system_required=True)
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     p.add_argument(
         "--force",
         action="store_true",
         help="write into an --out directory that holds other files (never one holding a run)",
-    )
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help=set_help,
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_train)

@@ -44,6 +44,7 @@ nav:
       - cac.runs: api/runs.md
       - cac.experiments: api/experiments.md
       - cac.deploy: api/deploy.md
+      - cac.integrations: api/integrations.md
       - cac.ros2: api/ros2.md
       - Foundation: api/foundation.md
       - cac.cli: api/cli.md

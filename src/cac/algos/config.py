@@ -276,7 +276,7 @@ class ConfigField(typing.NamedTuple):
 def field_docs(cls: type) -> dict[str, str]:
     """The docstring written under each field of the dataclass ``cls``, as one plain line.
 
-    Read from the class source with :mod:`ast`: a string expression right after an annotated
+    Read from the class source with ``ast``: a string expression right after an annotated
     assignment documents that field (the convention of CleanRL and of this package).
     """
     docs: dict[str, str] = {}

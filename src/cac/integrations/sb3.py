@@ -68,7 +68,7 @@ class TrackingVecEnv(VecEnv):
     holds ``"terminal_observation"`` (the last observation of the episode that ended) and every
     info ``"TimeLimit.truncated"`` (the reference ended without leaving the box, so the value of
     the terminal observation is bootstrapped). The environments share one random generator: the
-    first of SB3's per-environment seeds (``seed`` here, :meth:`seed`, or ``PPO(seed=...)``)
+    first of SB3's per-environment seeds (``seed`` here, :meth:`!seed`, or ``PPO(seed=...)``)
     seeds the batch at the next :meth:`reset`, and an unseeded first reset draws a random seed.
     They share their attributes too (``get_attr``, ``set_attr``, ``env_method`` act on the batch),
     and no gymnasium wrapper lies inside (``env_is_wrapped`` is always False).

@@ -249,3 +249,21 @@ def test_reference_files_round_trip(tmp_path, suffix, capsys):
 def test_node_main_without_ros_is_a_clear_error(capsys):
     assert node_main([]) == 2
     assert "needs ROS 2" in capsys.readouterr().err
+
+
+def test_time_input_uses_the_trained_horizon_not_the_reference_length():
+    # A reference that stopped after 3 steps, for a policy trained with L_max = 200: the
+    # policy must see t = k / 200 as in simulation, not k / 3.
+    now = [0.0]
+    seen = []
+    core = _core(lambda: now[0])
+    core.control = lambda x, x_ref, u_ref, t: (seen.append(t), u_ref)[1]
+    core.max_steps = 200
+    core.on_odometry(-1.5, 1.0, math.pi)
+    for _ in range(3):
+        core.tick()
+    assert seen == [0.0, 1 / 200, 2 / 200]
+    core.max_steps = None  # without the metadata: the reference's own length, as before
+    core.k, seen[:] = 1, []
+    core.tick()
+    assert seen == [1 / 3]

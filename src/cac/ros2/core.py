@@ -45,6 +45,10 @@ class TrackingCore:
     u_max: np.ndarray
     odom_timeout: float = 0.5
     clock: Callable[[], float] = time.monotonic
+    max_steps: int | None = None
+    """L_max of the time input t = k / L_max the policy was trained with (the exported
+    metadata's ``max_steps``); None uses the reference's own length, which differs for a
+    reference that stopped before the horizon."""
     x: np.ndarray | None = None
     odom_time: float | None = None
     k: int = 0
@@ -54,6 +58,11 @@ class TrackingCore:
     failed_commands: int = 0
     """Ticks that published zero because the controller raised or returned a non-finite u."""
     log: list[dict[str, float | str]] = field(default_factory=list)
+
+    @property
+    def time_scale(self) -> int:
+        """The L_max of t = k / L_max."""
+        return self.reference.steps if self.max_steps is None else self.max_steps
 
     def on_odometry(self, p_x: float, p_y: float, theta: float) -> None:
         """Latest pose estimate (TurtleBot3 state x = [p_x, p_y, θ])."""
@@ -83,7 +92,7 @@ class TrackingCore:
         # Any failure, not only a known one: a crashed node leaves the robot on its last command.
         try:
             u = np.asarray(
-                self.control(x, x_ref, u_ref, self.k / self.reference.steps), dtype=np.float64
+                self.control(x, x_ref, u_ref, self.k / self.time_scale), dtype=np.float64
             )
         except Exception as e:
             self.failed_commands += 1

@@ -141,6 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         np.asarray(meta["u_bounds"][1]),
         float(params.odom_timeout),
         clock=lambda: node.get_clock().now().nanoseconds * 1e-9,
+        max_steps=int(meta["max_steps"]),
     )
     messages = SimpleNamespace(
         Twist=geometry.Twist,

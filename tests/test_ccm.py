@@ -355,3 +355,36 @@ def test_certificate_statistics_of_a_linear_closed_loop():
     assert fast["closed_loop_max_real_eig"]["median"] == pytest.approx(-0.6)
     assert fast["conditions"] == ["C_M", "C_W1", "C_W2"]
     assert conditions(make_system("turtlebot")) == ("C_M",)
+
+
+def test_cmg_warm_up_finds_a_ccm_of_a_linear_closed_loop():
+    """ẋ = Ax + Bu with u = −K(x − x*): A − BK is Hurwitz with rate 0.6 > λ = 0.5, so a constant
+    CCM exists; gradient steps on Eq. (9) find one (C_M ≺ 0 on held-out states)."""
+    system = Linear()
+    K0 = torch.tensor([[1.5, 0.7]])
+
+    def policy(x_, x_ref_, u_ref_, t_):
+        return -(x_ - x_ref_) @ K0.T.to(x_)
+
+    torch.manual_seed(0)
+    cmg = MetricGenerator.for_system(system, stochastic=False)
+    optimiser = torch.optim.Adam(cmg.parameters(), lr=3e-3)
+    generator = torch.Generator().manual_seed(5)
+    config = CCMLossConfig(pd_form="max", w2_squared=True)
+
+    def batch(count):
+        x = (torch.rand(count, 2, generator=generator) * 2 - 1) * 3
+        return x, torch.zeros_like(x), torch.zeros(count, 1)
+
+    for _ in range(300):
+        x, x_ref, u_ref = batch(256)
+        loop = closed_loop(system, x, x_ref, u_ref, policy).detached()
+        loss = ccm_loss(cmg.W, loop, x, x - x_ref, config, generator=generator)
+        optimiser.zero_grad()
+        loss.total.backward()
+        optimiser.step()
+    x, x_ref, u_ref = batch(2048)
+    loop = closed_loop(system, x, x_ref, u_ref, policy).detached()
+    with torch.no_grad():
+        C_M = ccm_residuals(cmg.W, loop, x, LAM).C_M
+    assert bool((torch.linalg.eigvalsh(C_M)[:, -1] < 0).all())

@@ -8,7 +8,9 @@ import torch
 from cac.algos.config import TrainConfig, from_dict, replace, to_dict
 from cac.algos.loop import Trainer, load_checkpoint
 from cac.algos.presets import preset_config
+from cac.certificates.ccm import closed_loop
 from cac.cli import main
+from cac.rl.ppo import flatten
 from cac.runs import evaluate_run
 
 TIMING = ["wall_seconds"]
@@ -248,3 +250,32 @@ def test_sampled_metric_run_resumes_exactly(tmp_path):
     config = preset_config("cac", "car", "smoke", seed=1, **options)
     Trainer(config, tmp_path / "part", resume=True, progress=False, log=lambda m: None).train()
     pd.testing.assert_frame_equal(_metrics(tmp_path / "whole"), _metrics(tmp_path / "part"))
+
+
+def test_cmg_schedule_warm_up_target_and_shuffled_phases(tmp_path):
+    from cac.rl.ppo import collect
+
+    # A target no loss can miss: the warm-up stops after its first step.
+    trainer, cac = _cac(
+        tmp_path,
+        "a",
+        **{"cac.cmg_warmup_steps": 50, "cac.cmg_warmup_target": 1e9, "cac.cmg_steps": 3},
+    )
+    summary = trainer.train()
+    assert summary["cmg_warmup_steps_taken"] == 1
+    phases = -(-summary["updates"] // 3)
+    assert summary["cmg_steps"] == 1 + 3 * phases
+    # Shuffled minibatches: the closed loop computed once for all 256 states of the rollout
+    # and sliced is the closed loop of the slice, so reusing it changes nothing.
+    trainer, cac = _cac(tmp_path, "b", **{"cac.cmg_sampling": "shuffle", "cac.cmg_steps": 4})
+    rollout = collect(trainer.env, cac.policy, trainer.buffer, trainer.generators["actions"])
+    obs = flatten(rollout.obs)
+    whole = closed_loop(cac.model(), *obs[:3], cac.policy.mean, obs.t).detached()
+    idx = torch.tensor([3, 200, 17, 64])
+    part = closed_loop(cac.model(), *(f[idx] for f in obs[:3]), cac.policy.mean, obs.t[idx])
+    for a, b in zip((term[idx] for term in whole), part, strict=True):
+        torch.testing.assert_close(a, b.detach(), rtol=1e-5, atol=1e-6)
+    # 256 states in batches of 64: four steps see each state once.
+    cac._cmg_phase(rollout, 4)
+    assert cac.cmg_steps == 4 and cac.cmg_samples == 256
+    trainer.close()

@@ -15,7 +15,7 @@ from torch import Tensor
 from cac.algos.base import Generators
 from cac.algos.config import TrainConfig
 from cac.algos.ppo import PPOAlgorithm
-from cac.certificates.ccm import closed_loop
+from cac.certificates.ccm import ClosedLoop, closed_loop
 from cac.certificates.losses import ccm_loss
 from cac.certificates.metric import MetricGenerator, metric_inverse, save_metric
 from cac.rl.ppo import flatten
@@ -46,6 +46,8 @@ class CACAlgorithm(PPOAlgorithm):
         """CMG gradient steps so far."""
         self.cmg_samples = 0
         """States those steps saw, counted with repetition."""
+        self.cmg_warmup_taken = 0
+        """Steps the warm-up took (at most ``cac.cmg_warmup_steps``)."""
         self.reward_noise: Tensor | None = None
         """ξ of the metric field the reward uses this phase (``metric_sample = "phase"``)."""
 
@@ -69,23 +71,43 @@ class CACAlgorithm(PPOAlgorithm):
         c = self.config.cac
         if iteration % c.ppo_updates_per_cmg != 0:
             return rollout, {}
-        steps = c.cmg_steps + (c.cmg_warmup_steps if iteration == 0 else 0)
-        parts = self._cmg_phase(rollout, steps)
+        parts: dict[str, float] = {}
+        if iteration == 0 and c.cmg_warmup_steps > 0:
+            parts = self._cmg_phase(rollout, c.cmg_warmup_steps, c.cmg_warmup_target)
+            self.cmg_warmup_taken = self.cmg_steps
+        parts.update(self._cmg_phase(rollout, c.cmg_steps))
         parts.update(self.summary())
         if c.metric_sample == "phase":
             self.reward_noise, _ = self.cmg.field_sample(self.generators["cmg"])
         return self._relabel(rollout), parts
 
-    def _cmg_phase(self, rollout: Rollout, steps: int) -> dict[str, float]:
-        """``steps`` CMG gradient steps on states of ``rollout`` under the frozen policy."""
+    def _cmg_phase(
+        self, rollout: Rollout, steps: int, target: float | None = None
+    ) -> dict[str, float]:
+        """Up to ``steps`` CMG gradient steps on states of ``rollout`` under the frozen policy;
+        with ``target``, stop once the CCM terms average at or below it."""
         c, generator, learned = self.config.cac, self.generators["cmg"], self.model()
         obs = flatten(rollout.obs)
+        size = obs.x.shape[0]
+        batch = min(c.cmg_batch, size)
+        frozen = None
+        if c.cmg_sampling == "shuffle":
+            # The policy and the model are frozen for the phase: one closed loop serves all steps.
+            frozen = closed_loop(learned, *obs[:3], self.policy.mean, obs.t).detached()
+        order, cursor = torch.empty(0, dtype=torch.long), 0
         parts: dict[str, float] = {}
         for _ in range(steps):
-            size = obs.x.shape[0]
-            idx = torch.randint(size, (min(c.cmg_batch, size),), generator=generator)
+            if frozen is None:
+                idx = torch.randint(size, (batch,), generator=generator)
+            else:
+                if cursor + batch > order.shape[0]:
+                    order, cursor = torch.randperm(size, generator=generator), 0
+                idx, cursor = order[cursor : cursor + batch], cursor + batch
             x, x_ref, u_ref, t = (f[idx] for f in obs)
-            loop = closed_loop(learned, x, x_ref, u_ref, self.policy.mean, t).detached()
+            if frozen is None:
+                loop = closed_loop(learned, x, x_ref, u_ref, self.policy.mean, t).detached()
+            else:
+                loop = ClosedLoop(*(term[idx] for term in frozen))
             error = self.system.state_error(x, x_ref)
             M_reward = self.reward_metric(x)
             loss = ccm_loss(
@@ -110,6 +132,9 @@ class CACAlgorithm(PPOAlgorithm):
             self.cmg_samples += x.shape[0]
             parts = {f"cmg_{k}": float(v.detach()) for k, v in loss.parts.items()}
             parts["cmg_loss"] = float(loss.total.detach())
+            conditions = sum(v for k, v in parts.items() if k not in ("cmg_entropy", "cmg_loss"))
+            if target is not None and conditions <= target:
+                break
         return parts
 
     def _relabel(self, rollout: Rollout) -> Rollout:
@@ -121,7 +146,11 @@ class CACAlgorithm(PPOAlgorithm):
         return rollout._replace(rewards=rewards.reshape(rollout.rewards.shape))
 
     def summary(self) -> dict[str, Any]:
-        return {"cmg_steps": self.cmg_steps, "cmg_samples": self.cmg_samples}
+        return {
+            "cmg_steps": self.cmg_steps,
+            "cmg_samples": self.cmg_samples,
+            "cmg_warmup_steps_taken": self.cmg_warmup_taken,
+        }
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -138,6 +167,7 @@ class CACAlgorithm(PPOAlgorithm):
         self.cmg_optimiser.load_state_dict(payload["cmg_optimiser"])
         counts = payload["cmg_counts"]
         self.cmg_steps, self.cmg_samples = int(counts["cmg_steps"]), int(counts["cmg_samples"])
+        self.cmg_warmup_taken = int(counts["cmg_warmup_steps_taken"])
         self.reward_noise = payload["reward_noise"]
 
     def save_best(self, run: RunPaths, extra: dict[str, Any]) -> None:

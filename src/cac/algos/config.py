@@ -39,7 +39,16 @@ class CACConfig:
     cmg_steps: int = 1
     """CMG gradient steps per CMG phase."""
     cmg_warmup_steps: int = 0
-    """Extra CMG gradient steps in the first phase, before the first policy update."""
+    """At most this many extra CMG gradient steps in the first phase, on the initial policy's
+    rollout, before the first policy update (the warm-up)."""
+    cmg_warmup_target: float = 0.0
+    """The warm-up stops early once the CCM terms of Eq. (9) (without the entropy) average at
+    or below this on its minibatch; 0 means once every condition holds with its margin."""
+    cmg_sampling: str = "replace"
+    """How a CMG step draws its ``cmg_batch`` states from the latest rollout: ``replace``
+    (uniformly, with replacement) or ``shuffle`` (consecutive slices of a permutation, so
+    N·T / cmg_batch steps see every state once; the frozen closed loop, f̂, B̂, B⊥, their
+    Jacobians, u and K, is then computed once per phase for all states and reused)."""
     cmg_entropy: bool = True
     """The reward-conditioned CMG entropy term; False is the paper's ablation."""
     metric_scale: float = 5.0
@@ -61,6 +70,7 @@ class CACConfig:
             if getattr(self, name) < 1:
                 raise ValueError(f"cac.{name} must be at least 1, got {getattr(self, name)}")
         for name, choices in (
+            ("cmg_sampling", ("replace", "shuffle")),
             ("reward_metric", ("raw", "normalised")),
             ("reward_form", ("squared", "distance")),
             ("metric_sample", ("mean", "phase")),

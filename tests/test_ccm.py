@@ -388,3 +388,44 @@ def test_cmg_warm_up_finds_a_ccm_of_a_linear_closed_loop():
     with torch.no_grad():
         C_M = ccm_residuals(cmg.W, loop, x, LAM).C_M
     assert bool((torch.linalg.eigvalsh(C_M)[:, -1] < 0).all())
+
+
+@pytest.mark.parametrize("name", ["car", "pvtol", "neurallander"])
+def test_structured_metric_makes_C_W2_vanish(name):
+    system = make_system(name)
+    generator = torch.Generator().manual_seed(31)
+    x = random_states(system, 16, generator)
+    x_ref, u_ref = _reference(system, x, generator)
+    loop = closed_loop(system, x, x_ref, u_ref).detached()
+    free = _cmg(system)
+    structured = _cmg(system, structured=True)
+    sample = structured.sampler(x, generator)
+    for W_fn in (structured.W, sample):
+        C_W2 = ccm_residuals(W_fn, loop, x, LAM).C_W2.detach()
+        assert float(C_W2.abs().max()) < 1e-9
+    # The free W of the same shape does not: the structure, not the system, does it.
+    assert float(ccm_residuals(free.W, loop, x, LAM).C_W2.abs().max()) > 1e-3
+    # W stays symmetric positive definite above its floor.
+    W = structured.W(x)
+    torch.testing.assert_close(W, W.transpose(-1, -2))
+    eig = torch.linalg.eigvalsh(W)
+    assert bool((eig >= structured.config.w_lb - 1e-9).all())
+
+
+def test_structured_metric_needs_a_constant_coordinate_aligned_B():
+    from cac.certificates.metric import unactuated_coordinates
+
+    assert unactuated_coordinates(make_system("car")) == (0, 1)
+    assert unactuated_coordinates(make_system("pvtol")) == (0, 1, 2, 3)
+    with pytest.raises(ValueError, match="needs a constant B"):
+        MetricGenerator.for_system(make_system("turtlebot"), structured=True)
+
+
+def test_structured_metric_checkpoint_round_trip(tmp_path):
+    car = make_system("car")
+    cmg = MetricGenerator.for_system(car, structured=True)
+    save_metric(tmp_path / "m.pt", cmg)
+    loaded = load_metric(tmp_path / "m.pt")
+    assert loaded.config.unactuated == (0, 1)
+    x = random_states(car, 5, torch.Generator().manual_seed(2)).float()
+    torch.testing.assert_close(loaded.W(x), cmg.W(x))

@@ -37,7 +37,9 @@ class C3MAlgorithm(RolloutAlgorithm):
         c = config.c3m
         net = C3MNetConfig(config.system, c.hidden, c.width, c.explore_std)
         self.policy: C3MController = C3MController(net, system)
-        self.cmg = MetricGenerator.for_system(system, stochastic=False)
+        self.cmg = MetricGenerator.for_system(
+            system, structured=c.structured_metric, stochastic=False
+        )
         parameters = [*self.policy.parameters(), *self.cmg.parameters()]
         self.optimiser = torch.optim.Adam(parameters, lr=c.lr)
 

@@ -40,7 +40,7 @@ class CACAlgorithm(PPOAlgorithm):
         self, config: TrainConfig, system: ControlAffineSystem, generators: Generators
     ) -> None:
         super().__init__(config, system, generators)
-        self.cmg = MetricGenerator.for_system(system)
+        self.cmg = MetricGenerator.for_system(system, structured=config.cac.structured_metric)
         self.cmg_optimiser = torch.optim.Adam(self.cmg.parameters(), lr=config.cac.cmg_lr)
         self.cmg_steps = 0
         """CMG gradient steps so far."""

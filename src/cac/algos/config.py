@@ -51,6 +51,10 @@ class CACConfig:
     Jacobians, u and K, is then computed once per phase for all states and reused)."""
     cmg_entropy: bool = True
     """The reward-conditioned CMG entropy term; False is the paper's ablation."""
+    structured_metric: bool = False
+    """C3M's structured W (see ``MetricConfig.unactuated``): C_W2 = 0 by construction where B
+    is constant and acts on a subset of the coordinates (Car, PVTOL, NeuralLander); under the
+    learned model only as nearly as B̂ is (the coordinates are taken from the true system)."""
     metric_scale: float = 5.0
     """s: the metric of ``cac-fixed-metric`` is M = s·I, of trace n·s, the trace the reward's
     metric is normalised to with ``reward_metric = "normalised"`` (s = 5 was good on the Car)."""
@@ -105,6 +109,8 @@ class C3MConfig:
     """States drawn from the latest rollout for one gradient step."""
     grad_steps: int = 10
     """Gradient steps on the CCM loss per round of rollouts."""
+    structured_metric: bool = False
+    """C3M's structured W (as ``cac.structured_metric``)."""
 
     def __post_init__(self) -> None:
         if not self.lr > 0:

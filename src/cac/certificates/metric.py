@@ -43,10 +43,20 @@ class MetricConfig:
     """Gaussian over Ŵ (CAC); False gives a deterministic metric (C3M)."""
     init_log_std: float = -1.0
     """Initial bias of the log-std head."""
+    unactuated: tuple[int, ...] = ()
+    """Structured W (C3M's design; empty: a free W). The columns of Ŵ for these coordinates
+    come from a network of x[unactuated] alone, so the block of W they span does not depend
+    on the actuated coordinates. Where B is constant and acts on the other coordinates only,
+    that block is the one B⊥ sees, so C_W2 = B⊥ᵀ(∂_b W)B⊥ = 0 by construction (Eq. 5); under
+    a learned B̂, only as nearly as B̂ is constant and aligned."""
 
     def __post_init__(self) -> None:
         if self.n < 1:
             raise ValueError(f"n must be at least 1, got {self.n}")
+        if len(set(self.unactuated)) != len(self.unactuated) or not all(
+            0 <= i < self.n for i in self.unactuated
+        ):
+            raise ValueError(f"unactuated must list distinct coordinates of 0 … {self.n - 1}")
         if not self.w_lb > 0:
             raise ValueError(f"w_lb must be positive, got {self.w_lb}")
         lo, hi = LOG_STD_RANGE
@@ -61,6 +71,7 @@ class MetricGenerator(nn.Module):
     x_center: Tensor
     x_scale: Tensor
     eye: Tensor
+    columns: Tensor
 
     def __init__(
         self, config: MetricConfig, x_min: Tensor | None = None, x_max: Tensor | None = None
@@ -69,13 +80,31 @@ class MetricGenerator(nn.Module):
         self.config = config
         n = config.n
         self.n = n
+        unact = list(config.unactuated)
+        act = [i for i in range(n) if i not in unact]
+        # Ŵ's columns: those of ``act`` from the body over x, those of ``unact`` from a body over
+        # x[unact]; ``columns`` puts them back in coordinate order.
         self.body = mlp(n, config.hidden[:-1], config.hidden[-1])
         self.body.append(nn.Tanh())
-        self.mean_head = nn.Linear(config.hidden[-1], n * n)
-        self.log_std_head = nn.Linear(config.hidden[-1], n * n) if config.stochastic else None
-        if self.log_std_head is not None:
-            nn.init.zeros_(self.log_std_head.weight)
-            nn.init.constant_(self.log_std_head.bias, config.init_log_std)
+        self.mean_head = nn.Linear(config.hidden[-1], n * len(act))
+        self.log_std_head = (
+            nn.Linear(config.hidden[-1], n * len(act)) if config.stochastic else None
+        )
+        self.unact_body: nn.Sequential | None = None
+        self.unact_mean_head: nn.Linear | None = None
+        self.unact_log_std_head: nn.Linear | None = None
+        if unact:
+            self.unact_body = mlp(len(unact), config.hidden[:-1], config.hidden[-1])
+            self.unact_body.append(nn.Tanh())
+            self.unact_mean_head = nn.Linear(config.hidden[-1], n * len(unact))
+            if config.stochastic:
+                self.unact_log_std_head = nn.Linear(config.hidden[-1], n * len(unact))
+        for head in (self.log_std_head, self.unact_log_std_head):
+            if head is not None:
+                nn.init.zeros_(head.weight)
+                nn.init.constant_(head.bias, config.init_log_std)
+        self.act, self.unact = act, unact
+        self.register_buffer("columns", torch.argsort(torch.tensor(act + unact)), persistent=False)
         lo = torch.full((n,), -1.0) if x_min is None else x_min.float()
         hi = torch.full((n,), 1.0) if x_max is None else x_max.float()
         self.register_buffer("x_center", (hi + lo) / 2)
@@ -83,22 +112,41 @@ class MetricGenerator(nn.Module):
         self.register_buffer("eye", torch.eye(n))
 
     @classmethod
-    def for_system(cls, system: ControlAffineSystem, **options: Any) -> MetricGenerator:
-        """A CMG for ``system`` whose input is scaled by the state box X."""
-        config = MetricConfig(system=system.name, n=system.n, **options)
-        return cls(config, system.x_min, system.x_max)
+    def for_system(
+        cls, system: ControlAffineSystem, structured: bool = False, **options: Any
+    ) -> MetricGenerator:
+        """A CMG for ``system`` whose input is scaled by the state box X.
 
-    def _features(self, x: Tensor) -> Tensor:
-        return self.body((x - self.x_center.to(x)) / self.x_scale.to(x))
+        ``structured`` gives C3M's W, whose B⊥ block ignores the actuated coordinates
+        (:func:`unactuated_coordinates`)."""
+        unactuated = unactuated_coordinates(system) if structured else ()
+        config = MetricConfig(system=system.name, n=system.n, unactuated=unactuated, **options)
+        return cls(config, system.x_min, system.x_max)
 
     def distribution(self, x: Tensor) -> tuple[Tensor, Tensor | None]:
         """Mean and log-std of Ŵ, each (N, n, n) (log-std None for a deterministic CMG)."""
-        h = self._features(x)
-        mean = self.mean_head(h).reshape(-1, self.n, self.n)
+        scaled = (x - self.x_center.to(x)) / self.x_scale.to(x)
+        h = self.body(scaled)
+        parts = [(self.mean_head, self.log_std_head, h, len(self.act))]
+        if self.unact_body is not None and self.unact_mean_head is not None:
+            hu = self.unact_body(scaled[:, self.unact])
+            parts.append((self.unact_mean_head, self.unact_log_std_head, hu, len(self.unact)))
+        means = [head(f).reshape(-1, self.n, k) for head, _, f, k in parts]
+        mean = self._in_order(means)
         if self.log_std_head is None:
             return mean, None
-        log_std = self.log_std_head(h).clamp(*LOG_STD_RANGE).reshape(-1, self.n, self.n)
-        return mean, log_std
+        log_stds = [
+            head(f).clamp(*LOG_STD_RANGE).reshape(-1, self.n, k)
+            for _, head, f, k in parts
+            if head is not None
+        ]
+        return mean, self._in_order(log_stds)
+
+    def _in_order(self, blocks: list[Tensor]) -> Tensor:
+        """Column blocks (actuated, then unactuated) as one (N, n, n) in coordinate order."""
+        if len(blocks) == 1:
+            return blocks[0]
+        return torch.cat(blocks, dim=-1)[..., self.columns]
 
     def W_from(self, W_hat: Tensor) -> Tensor:
         """W = ŴᵀŴ + w_lb·I: (N, n, n) → (N, n, n)."""
@@ -157,6 +205,28 @@ class MetricGenerator(nn.Module):
     def M(self, x: Tensor) -> Tensor:
         """M = W⁻¹ of the mean W by a Cholesky solve: (N, n) → (N, n, n)."""
         return metric_inverse(self.W(x))
+
+
+def unactuated_coordinates(system: ControlAffineSystem, samples: int = 64) -> tuple[int, ...]:
+    """The coordinates B never acts on, where B is constant and acts on the others only (then
+    B⊥ spans the unactuated axes); a clear error for a system where the structured W does not
+    make C_W2 vanish (B varying with x, as the TurtleBot's, or mixing coordinates)."""
+    generator = torch.Generator().manual_seed(0)
+    x = system.x_min + (system.x_max - system.x_min) * torch.rand(
+        samples, system.n, generator=generator
+    )
+    B = system.B(x)
+    if not torch.allclose(B, B[:1].expand_as(B), atol=1e-9):
+        raise ValueError(
+            f"a structured metric needs a constant B, and {system.name}'s B varies with x"
+        )
+    acted = B[0].abs().sum(-1) > 0
+    if int(acted.sum()) != system.m or int(torch.linalg.matrix_rank(B[0][acted])) != system.m:
+        raise ValueError(
+            f"a structured metric needs B to act on m = {system.m} coordinates with full rank; "
+            f"{system.name}'s B acts on {int(acted.sum())}"
+        )
+    return tuple(int(i) for i in torch.nonzero(~acted).flatten())
 
 
 def metric_inverse(W: Tensor) -> Tensor:

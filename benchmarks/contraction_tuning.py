@@ -16,13 +16,15 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from cac.eval.metrics import mean_ci95
-from cac.experiments.sweep import plan, run_sweep
+from cac.experiments.sweep import Job, plan, run_sweep
+from cac.rundir import RunPaths
 from cac.runtime import machine_info, write_report
 
 SCALE_FREE = {
@@ -51,6 +53,14 @@ CONFIGS: dict[str, tuple[str, dict[str, Any]]] = {
 """Configuration name → (sweep method, overrides): three for each method."""
 
 
+def finished(job: Job) -> dict[str, Any]:
+    """A job's sweep record from its run directory: its summary if it has finished."""
+    summary = RunPaths.of(job.out).summary
+    if not summary.is_file():
+        return {**asdict(job), "status": "failed"}
+    return {**asdict(job), "status": "done", "summary": json.loads(summary.read_text())}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--systems", default="car,turtlebot")
@@ -58,13 +68,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", default="benchmarks/runs/tuning")
     parser.add_argument("--results", default="benchmarks/results")
+    parser.add_argument(
+        "--report-only",
+        action="store_true",
+        help="tabulate the runs that have finished, train nothing (the sweep resumes later)",
+    )
     args = parser.parse_args(argv)
     systems = [s for s in args.systems.split(",") if s]
     root = Path(args.out)
     jobs = []
     for name, (method, overrides) in CONFIGS.items():
         jobs += plan(systems, [method], range(args.seeds), "quick", root / name, overrides)
-    results = run_sweep(jobs, root, workers=args.workers)
+    if args.report_only:
+        results = [finished(job) for job in jobs]
+    else:
+        results = run_sweep(jobs, root, workers=args.workers)
     rows = []
     for name, (method, overrides) in CONFIGS.items():
         for system in systems:
@@ -76,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
                 and r["status"] != "failed"
             ]
             scores = np.array([r["summary"]["validation_mauc"] for r in done])
-            mean, half = mean_ci95(scores) if scores.size else (float("nan"), None)
+            mean, half = mean_ci95(scores) if scores.size else (None, None)
             rows.append(
                 {
                     "config": name,
@@ -97,12 +115,18 @@ def main(argv: list[str] | None = None) -> int:
         "| system | config | method | seeds | validation MAUC | wall (s) |",
         "|---|---|---|---:|---:|---:|",
     ]
-    for row in sorted(rows, key=lambda r: (r["system"], r["method"], r["validation_mauc"])):
+
+    def rank(row: dict[str, Any]) -> tuple[str, str, float]:
+        score = row["validation_mauc"]
+        return row["system"], row["method"], float("inf") if score is None else score
+
+    for row in sorted(rows, key=rank):
         ci = f" ± {row['ci95']:.3f}" if row["ci95"] is not None else ""
+        score = "–" if row["validation_mauc"] is None else f"{row['validation_mauc']:.3f}{ci}"
         wall = f"{row['wall_seconds']:.0f}" if row["wall_seconds"] is not None else "–"
         table.append(
             f"| {row['system']} | {row['config']} | {row['method']} | {row['seeds']} | "
-            f"{row['validation_mauc']:.3f}{ci} | {wall} |"
+            f"{score} | {wall} |"
         )
     table += ["", "Configurations:", ""]
     for name, (method, overrides) in CONFIGS.items():

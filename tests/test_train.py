@@ -177,6 +177,12 @@ def test_fixed_metric_method_has_cacs_reward_shape_and_no_cmg(tmp_path, capsys):
     # r = 1/(1 + s‖δx‖²) with s = 2: 1/(1 + 0.5) and 1/(1 + 6).
     torch.testing.assert_close(reward, torch.tensor([1 / 1.5, 1 / 7.0]))
     trainer.close()
+    # The distance form applies to it too: 1/(1 + √0.5) and 1/(1 + √6).
+    distance = replace(config, {"cac.reward_form": "distance"})
+    trainer = Trainer(distance, tmp_path / "distance", progress=False, log=lambda m: None)
+    reward = trainer.env.reward_fn(torch.zeros(2, 4), error)
+    torch.testing.assert_close(reward, 1 / (1 + torch.tensor([0.5, 6.0]).sqrt()))
+    trainer.close()
 
 
 def _cac(tmp_path, name, **overrides):

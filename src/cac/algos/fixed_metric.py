@@ -1,17 +1,20 @@
 """``cac-fixed-metric`` (SPEC §13.2): CAC's reward with a constant metric and no CMG.
 
-r = 1/(1 + δxᵀ(s·I)δx) with s = ``cac.metric_scale``. It has the shape of CAC's reward but no
+r = 1/(1 + δxᵀ(s·I)δx) with s = ``cac.metric_scale`` (or its distance form, as
+``cac.reward_form`` says). It has the shape of CAC's reward but no
 contraction metric behind it, so CAC beating it is what a learned metric adds; it fits no
 dynamics model, so its whole budget goes to rollouts, as for PPO.
 """
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from torch import Tensor
 
 from cac.algos.ppo import PPOAlgorithm
-from cac.sim.rewards import MetricReward, RewardFn
+from cac.sim.rewards import MetricReward, RewardFn, RewardForm
 
 
 class FixedMetricAlgorithm(PPOAlgorithm):
@@ -23,4 +26,4 @@ class FixedMetricAlgorithm(PPOAlgorithm):
         def constant(x: Tensor) -> Tensor:
             return (scale * torch.eye(n, dtype=x.dtype)).expand(x.shape[0], n, n)
 
-        return MetricReward(constant)
+        return MetricReward(constant, cast(RewardForm, self.config.cac.reward_form))

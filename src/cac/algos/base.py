@@ -27,7 +27,7 @@ from cac.algos.config import TrainConfig
 from cac.algos.fit_dynamics import FitResult
 from cac.eval.controllers import Controller
 from cac.models.dynamics import LearnedSystem
-from cac.models.policy import FeedbackPolicy
+from cac.models.policy import FeedbackPolicy, PolicyController
 from cac.rl.storage import Rollout
 from cac.rundir import RunPaths
 from cac.sim.rewards import RewardFn, tracking_reward
@@ -92,6 +92,15 @@ class RolloutAlgorithm(Algorithm):
 
     policy: FeedbackPolicy
     """The feedback law the collector samples and the validation bank scores (its mean)."""
+
+    @classmethod
+    def load_controller(cls, run: RunPaths, config: TrainConfig) -> Controller:
+        """The saved best policy's mean; an algorithm whose policy is a network only says how
+        to load it (:meth:`~Algorithm.load_policy`)."""
+        policy = cls.load_policy(run, config)
+        if policy is None:
+            raise NotImplementedError(f"{cls.__name__} saves no policy network; say how to load it")
+        return PolicyController(policy)
 
     def reward(self) -> RewardFn:
         """The reward the simulator computes while collecting (PPO's by default)."""

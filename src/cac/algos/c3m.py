@@ -16,9 +16,7 @@ from cac.algos.config import TrainConfig
 from cac.certificates.ccm import closed_loop
 from cac.certificates.losses import ccm_loss
 from cac.certificates.metric import MetricGenerator, save_metric
-from cac.eval.controllers import Controller
 from cac.models.c3m import C3MController, C3MNetConfig, load_c3m, save_c3m
-from cac.models.policy import PolicyController
 from cac.rl.ppo import flatten
 from cac.rl.storage import Rollout
 from cac.rundir import RunPaths
@@ -98,7 +96,3 @@ class C3MAlgorithm(RolloutAlgorithm):
         controller = load_c3m(run.policy)
         check_trained_for(run.policy, controller.config.system, config)
         return controller
-
-    @classmethod
-    def load_controller(cls, run: RunPaths, config: TrainConfig) -> Controller:
-        return PolicyController(cls.load_policy(run, config))

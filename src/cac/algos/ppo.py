@@ -6,12 +6,10 @@ from typing import Any
 
 from cac.algos.base import Generators, RolloutAlgorithm, check_trained_for
 from cac.algos.config import TrainConfig
-from cac.eval.controllers import Controller
 from cac.models.policy import (
     Critic,
     GaussianPolicy,
     PolicyConfig,
-    PolicyController,
     load_policy,
     save_policy,
 )
@@ -51,7 +49,3 @@ class PPOAlgorithm(RolloutAlgorithm):
         policy = load_policy(run.policy)
         check_trained_for(run.policy, policy.config.system, config)
         return policy
-
-    @classmethod
-    def load_controller(cls, run: RunPaths, config: TrainConfig) -> Controller:
-        return PolicyController(cls.load_policy(run, config))

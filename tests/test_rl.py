@@ -51,22 +51,23 @@ def test_ppo_losses_on_a_hand_made_batch():
     torch.manual_seed(0)
     policy, critic = GaussianPolicy(PolicyConfig("car"), car), Critic(car)
     obs = _batch(car)
+    # One seed (S = 1) of 64 samples whose actions are the policy's mean.
     with torch.no_grad():
-        actions = policy.mean(*obs)
-        log_std = policy.std().log()
-        logp = (-log_std - 0.5 * math.log(2 * math.pi)).sum().expand(64)
-        values = critic(obs)
-    adv = torch.linspace(-1, 1, 64)
-    same = ppo_losses(policy, critic, obs, actions, logp, adv, values + 1, clip=0.2)
-    torch.testing.assert_close(same.policy, -adv.mean())
-    torch.testing.assert_close(same.value, torch.tensor(0.5))
+        mean = policy.mean(*obs).unsqueeze(0)
+        log_std = policy.std().log().unsqueeze(0)
+        logp = (-log_std - 0.5 * math.log(2 * math.pi)).sum().expand(1, 64)
+        values = critic(obs).unsqueeze(0)
+    adv = torch.linspace(-1, 1, 64).unsqueeze(0)
+    same = ppo_losses(mean, log_std, values, mean, logp, adv, values + 1, clip=0.2)
+    torch.testing.assert_close(same.policy, -adv.mean(1))
+    torch.testing.assert_close(same.value, torch.tensor([0.5]))
     assert float(same.approx_kl) == pytest.approx(0.0, abs=1e-6)
     assert float(same.clip_fraction) == 0.0
-    expected_entropy = (log_std + 0.5 * (1 + math.log(2 * math.pi))).sum()
+    expected_entropy = (log_std + 0.5 * (1 + math.log(2 * math.pi))).sum(1)
     torch.testing.assert_close(same.entropy, expected_entropy)
     # Old probabilities half the new ones: ratio 2, clipped to 1.2 for positive advantages only.
-    doubled = ppo_losses(policy, critic, obs, actions, logp - math.log(2), adv, values, clip=0.2)
-    expected = -torch.where(adv > 0, 1.2 * adv, 2.0 * adv).mean()
+    doubled = ppo_losses(mean, log_std, values, mean, logp - math.log(2), adv, values, clip=0.2)
+    expected = -torch.where(adv > 0, 1.2 * adv, 2.0 * adv).mean(1)
     torch.testing.assert_close(doubled.policy, expected)
     assert float(doubled.clip_fraction) == 1.0
     assert float(doubled.approx_kl) == pytest.approx(1 - math.log(2), rel=1e-5)
@@ -80,7 +81,9 @@ def test_collect_fills_the_buffer_reproducibly():
     def run():
         env = TrackingEnv(car, 8)
         env.reset(3)
-        return collect(env, policy, RolloutBuffer(20, 8, 4, 2), torch.Generator().manual_seed(1))
+        return collect(
+            env, [policy], RolloutBuffer(20, 8, 4, 2), [torch.Generator().manual_seed(1)]
+        )
 
     a, b = run(), run()
     assert a.actions.shape == (20, 8, 2) and a.steps == 160
@@ -97,7 +100,7 @@ def test_ppo_update_improves_the_surrogate_and_respects_the_kl_stop():
     ppo = PPO(GaussianPolicy(PolicyConfig("car"), car), Critic(car), config)
     env = TrackingEnv(car, 16)
     env.reset(0)
-    rollout = collect(env, ppo.policy, RolloutBuffer(16, 16, 4, 2), torch.Generator())
+    rollout = collect(env, [ppo.policy], RolloutBuffer(16, 16, 4, 2), [torch.Generator()])
     stats = ppo.update(rollout, torch.Generator().manual_seed(0))
     assert stats["minibatch_steps"] >= 1
     assert stats["approx_kl"] <= config.target_kl or stats["kl_stopped"] == 1.0

@@ -118,18 +118,19 @@ def test_an_integral_float_is_an_integer(tmp_path, capsys):
 
 
 def test_a_diverged_run_says_what_to_lower(tmp_path, capsys, monkeypatch):
-    from cac.rl.ppo import PPO
+    import cac.algos.ppo
 
-    real_update = PPO.update
+    real_update = cac.algos.ppo.ppo_update
 
-    def diverging(self, rollout, generator):  # what a huge learning rate does to the actor
-        stats = real_update(self, rollout, generator)
+    def diverging(learners, rollouts, generators):  # what a huge learning rate does to the actor
+        stats = real_update(learners, rollouts, generators)
         with torch.no_grad():
-            for p in self.policy.parameters():
-                p.fill_(float("nan"))
+            for learner in learners:
+                for p in learner.policy.parameters():
+                    p.fill_(float("nan"))
         return stats
 
-    monkeypatch.setattr(PPO, "update", diverging)
+    monkeypatch.setattr(cac.algos.ppo, "ppo_update", diverging)
     assert _train(tmp_path / "run") == 2
     err = capsys.readouterr().err
     assert "training diverged: after 1 updates the policy's actions are no longer finite" in err

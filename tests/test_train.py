@@ -173,14 +173,14 @@ def test_fixed_metric_method_has_cacs_reward_shape_and_no_cmg(tmp_path, capsys):
     assert method_of(config) == "cac-fixed-metric"
     trainer = Trainer(config, tmp_path / "again", progress=False, log=lambda m: None)
     error = torch.tensor([[0.5, 0.0, 0.0, 0.0], [1.0, 1.0, 0.0, 1.0]])
-    reward = trainer.env.reward_fn(torch.zeros(2, 4), error)
+    reward = trainer.algorithm.reward()(torch.zeros(2, 4), error)
     # r = 1/(1 + s‖δx‖²) with s = 2: 1/(1 + 0.5) and 1/(1 + 6).
     torch.testing.assert_close(reward, torch.tensor([1 / 1.5, 1 / 7.0]))
     trainer.close()
     # The distance form applies to it too: 1/(1 + √0.5) and 1/(1 + √6).
     distance = replace(config, {"cac.reward_form": "distance"})
     trainer = Trainer(distance, tmp_path / "distance", progress=False, log=lambda m: None)
-    reward = trainer.env.reward_fn(torch.zeros(2, 4), error)
+    reward = trainer.algorithm.reward()(torch.zeros(2, 4), error)
     torch.testing.assert_close(reward, 1 / (1 + torch.tensor([0.5, 6.0]).sqrt()))
     trainer.close()
 
@@ -260,6 +260,7 @@ def test_sampled_metric_run_resumes_exactly(tmp_path):
 
 def test_cmg_schedule_warm_up_target_and_shuffled_phases(tmp_path):
     from cac.rl.ppo import collect
+    from cac.rl.storage import RolloutBuffer
 
     # A target no loss can miss: the warm-up stops after its first step.
     trainer, cac = _cac(
@@ -274,7 +275,8 @@ def test_cmg_schedule_warm_up_target_and_shuffled_phases(tmp_path):
     # Shuffled minibatches: the closed loop computed once for all 256 states of the rollout
     # and sliced is the closed loop of the slice, so reusing it changes nothing.
     trainer, cac = _cac(tmp_path, "b", **{"cac.cmg_sampling": "shuffle", "cac.cmg_steps": 4})
-    rollout = collect(trainer.env, cac.policy, trainer.buffer, trainer.generators["actions"])
+    buffer = RolloutBuffer(16, 16, trainer.system.n, trainer.system.m)
+    rollout = collect(trainer.env, [cac.policy], buffer, [trainer.generators["actions"]])
     obs = flatten(rollout.obs)
     whole = closed_loop(cac.model(), *obs[:3], cac.policy.mean, obs.t).detached()
     idx = torch.tensor([3, 200, 17, 64])

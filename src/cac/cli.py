@@ -15,7 +15,7 @@ from cac.eval.banks import SPLITS
 EXIT_USAGE = 2
 
 
-def _print_json(data: dict[str, object]) -> None:
+def _print_json(data: dict[str, object] | list[dict[str, Any]]) -> None:
     print(json.dumps(data, allow_nan=False))
 
 
@@ -196,6 +196,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     from cac.algos.loop import train
     from cac.algos.presets import preset_config
 
+    if args.seeds is not None:
+        return _train_seeds(args)
     config = preset_config(
         args.algo, args.system, args.preset, args.seed, **_parse_overrides(args.set)
     )
@@ -217,6 +219,54 @@ def cmd_train(args: argparse.Namespace) -> int:
             f"run directory {args.out}"
         )
     return 0
+
+
+def _train_seeds(args: argparse.Namespace) -> int:
+    """``cac train --seeds A-B``: one process, one run directory ``OUT/seedS`` per seed."""
+    from cac.algos.loop import train_seeds
+    from cac.algos.presets import preset_config
+
+    overrides = _parse_overrides(args.set)
+    configs = [
+        preset_config(args.algo, args.system, args.preset, s, **overrides) for s in args.seeds
+    ]
+    outs = [Path(args.out) / f"seed{s}" for s in args.seeds]
+    summaries = train_seeds(
+        configs,
+        outs,
+        resume=args.resume,
+        progress=not args.json,
+        log=_log(args.json),
+        force=args.force,
+    )
+    for summary, out in zip(summaries, outs, strict=True):
+        summary["out"] = str(out)
+    if args.json:
+        _print_json(summaries)
+        return 0
+    for summary in summaries:
+        print(_summary_line(summary))
+    print(
+        f"{len(summaries)} seeds, {sum(s['env_steps'] for s in summaries)} env-steps in "
+        f"{max(s['wall_seconds'] for s in summaries):.1f} s; run directories {args.out}/seed*"
+    )
+    return 0
+
+
+def _seed_list(text: str) -> list[int]:
+    """``0-9``, ``0,2,5`` or ``0-3,7``: distinct seeds in the order given."""
+    seeds: list[int] = []
+    for part in (p.strip() for p in text.split(",")):
+        low, _, high = part.partition("-")
+        try:
+            first = _seed(low)
+            last = _seed(high) if high else first
+        except argparse.ArgumentTypeError as e:
+            raise argparse.ArgumentTypeError(f"seeds {text!r}: {e}") from None
+        if last < first:
+            raise argparse.ArgumentTypeError(f"seeds {text!r}: {part} is an empty range")
+        seeds += [s for s in range(first, last + 1) if s not in seeds]
+    return seeds
 
 
 def cmd_config(args: argparse.Namespace) -> int:
@@ -300,6 +350,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         args.address,
         progress=not args.json,
         force=args.force,
+        together=args.seeds_together,
     )
     failed = [r for r in results if r["status"] == "failed"]
     counts = {status: sum(r["status"] == status for r in results) for status in _STATUSES}
@@ -597,7 +648,14 @@ def build_parser() -> argparse.ArgumentParser:
         description=_train_description(),
     )
     _add_config_options(p, system_help, set_help, system_required=True)
-    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument(
+        "--seeds",
+        type=_seed_list,
+        metavar="SEEDS",
+        help="train several seeds in one process as one batch, e.g. 0-9 or 0,3,5; each gets "
+        "its own run directory OUT/seedS (instead of --seed)",
+    )
+    p.add_argument("--out", required=True, help="run directory (with --seeds: their parent)")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     p.add_argument(
         "--force",
@@ -638,7 +696,14 @@ def build_parser() -> argparse.ArgumentParser:
         default="local",
         help="local: a process pool on this machine; ray: a Ray cluster",
     )
-    p.add_argument("--workers", type=_positive_int, default=2, help="parallel jobs")
+    p.add_argument("--workers", type=_positive_int, default=2, help="parallel processes")
+    p.add_argument(
+        "--seeds-together",
+        type=_positive_int,
+        metavar="K",
+        help="seeds of one (system, method) each process trains as one batch (default: as "
+        "many as keep every worker busy, at most 10)",
+    )
     p.add_argument("--address", help="Ray cluster address (ray backend; default: a local Ray)")
     p.add_argument(
         "--set",

@@ -17,7 +17,7 @@ of the run's budget.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -28,9 +28,11 @@ from cac.algos.fit_dynamics import FitResult
 from cac.eval.controllers import Controller
 from cac.models.dynamics import LearnedSystem
 from cac.models.policy import FeedbackPolicy, PolicyController
+from cac.rl.stack import LearnerStack
 from cac.rl.storage import Rollout
 from cac.rundir import RunPaths
 from cac.sim.rewards import RewardFn, tracking_reward
+from cac.sim.tracking import Observation
 from cac.systems import system_name
 from cac.systems.base import ControlAffineSystem
 
@@ -103,8 +105,29 @@ class RolloutAlgorithm(Algorithm):
         return PolicyController(policy)
 
     def reward(self) -> RewardFn:
-        """The reward the simulator computes while collecting (PPO's by default)."""
+        """The reward of a transition, r(x′, δx′) (PPO's by default); the loop labels every
+        fresh rollout with it (:meth:`label`)."""
         return tracking_reward
+
+    def label(self, rollout: Rollout) -> Rollout:
+        """``rollout`` with the rewards of :meth:`reward` at the states its steps reached, all
+        T·N at once (the simulator's own reward is PPO's; several seeds share a simulator)."""
+        final = Observation(*(f.reshape(-1, f.shape[-1]) for f in rollout.final_obs))
+        rewards = self.reward()(final.x, self.system.state_error(final.x, final.x_ref))
+        return rollout._replace(rewards=rewards.reshape(rollout.rewards.shape))
+
+    @classmethod
+    def learner_stack(cls, algorithms: Sequence[RolloutAlgorithm]) -> LearnerStack | None:
+        """The stack that computes the policies of ``algorithms`` (seeds of one config) in one
+        batched pass while collecting; None to call each policy in turn."""
+        return None
+
+    @classmethod
+    def update_all(
+        cls, algorithms: Sequence[RolloutAlgorithm], rollouts: Sequence[Rollout]
+    ) -> list[dict[str, float]]:
+        """:meth:`update` of each seed on its rollout; PPO's does all seeds in one pass."""
+        return [a.update(r) for a, r in zip(algorithms, rollouts, strict=True)]
 
     def prepare(self, rollout: Rollout, iteration: int) -> tuple[Rollout, dict[str, float]]:
         """Work on a fresh rollout before the update (CAC: the CMG phase and its relabelling)."""

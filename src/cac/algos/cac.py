@@ -25,7 +25,6 @@ from cac.sim.rewards import (
     MetricReward,
     RewardFn,
     RewardForm,
-    metric_reward_from,
     normalise_trace,
 )
 from cac.systems.base import ControlAffineSystem
@@ -79,7 +78,8 @@ class CACAlgorithm(PPOAlgorithm):
         parts.update(self.summary())
         if c.metric_sample == "phase":
             self.reward_noise, _ = self.cmg.field_sample(self.generators["cmg"])
-        return self._relabel(rollout), parts
+        # The rewards under the just updated, now frozen, metric.
+        return self.label(rollout), parts
 
     def _cmg_phase(
         self, rollout: Rollout, steps: int, target: float | None = None
@@ -136,14 +136,6 @@ class CACAlgorithm(PPOAlgorithm):
             if target is not None and conditions <= target:
                 break
         return parts
-
-    def _relabel(self, rollout: Rollout) -> Rollout:
-        """Rewards of ``rollout`` under the current (just updated, now frozen) metric."""
-        final = flatten(rollout.final_obs)
-        error = self.system.state_error(final.x, final.x_ref)
-        form = cast(RewardForm, self.config.cac.reward_form)
-        rewards = metric_reward_from(error, self.reward_metric(final.x), form)
-        return rollout._replace(rewards=rewards.reshape(rollout.rewards.shape))
 
     def summary(self) -> dict[str, Any]:
         return {

@@ -10,7 +10,7 @@ draw comes from a saved generator, reaches the same result.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,7 +21,7 @@ import torch
 from tqdm.auto import tqdm
 
 from cac.algos.base import Algorithm, FittedAlgorithm, RolloutAlgorithm
-from cac.algos.config import TrainConfig, config_diff, to_dict
+from cac.algos.config import TrainConfig, config_diff, replace, to_dict
 from cac.algos.fit_dynamics import (
     FitResult,
     StepOnlySimulator,
@@ -37,10 +37,11 @@ from cac.eval.scoring import score
 from cac.io import atomic_write, write_json
 from cac.models.dynamics import LearnedSystem
 from cac.models.policy import PolicyController
-from cac.rl.ppo import collect
-from cac.rl.storage import RolloutBuffer
+from cac.rl.ppo import collect, split
+from cac.rl.storage import Rollout, RolloutBuffer
 from cac.rundir import RunLock, RunPaths, is_own_file, read_json
 from cac.runtime import num_threads
+from cac.sim.seeds import SeedEnvs
 from cac.sim.tracking import NonFiniteAction, TrackingEnv
 from cac.systems import make_system
 
@@ -192,9 +193,8 @@ class Trainer:
         }
         torch.manual_seed(seeds["networks"])
         self.algorithm = cls(config, self.system, self.generators)
-        c = config.ppo
-        self.env = TrackingEnv(self.system, c.num_envs, reward_fn=self.algorithm.reward())
-        self.buffer = RolloutBuffer(c.rollout_steps, c.num_envs, self.system.n, self.system.m)
+        # The simulator computes PPO's reward; the algorithm labels the rollout with its own.
+        self.env = TrackingEnv(self.system, config.ppo.num_envs)
         self.validation = make_bank(self.system, "validation")
         # Everything above validates the config; nothing is written before it succeeds.
         self._lock = prepare_run_dir(self.run, config, resume, force)
@@ -248,52 +248,31 @@ class Trainer:
 
     def train(self, max_updates: int | None = None) -> dict[str, Any]:
         """Train to the budget (or ``max_updates`` more updates, to simulate an interruption)."""
-        if not self._lock.held:
-            raise RuntimeError(f"this trainer has released {self.out}; build a new one to resume")
-        try:
-            return self._train(max_updates)
-        finally:
-            self.close()
+        return train_together([self], max_updates, progress=self.progress)[0]
 
-    def _train(self, max_updates: int | None) -> dict[str, Any]:
-        c, s = self.config, self.state
-        per_update = c.steps_per_update
-        bar = tqdm(
-            total=c.total_steps,
-            initial=s.env_steps,
-            unit="step",
-            unit_scale=True,
-            desc=f"{c.algo} {c.system} seed {c.seed}",
-            disable=not self.progress,
-        )
-        done_now = 0
-        try:
-            with num_threads(c.threads):
-                while s.env_steps + per_update <= c.total_steps:
-                    if max_updates is not None and done_now >= max_updates:
-                        return {"interrupted": True, "iteration": s.iteration}
-                    self._step(bar)
-                    done_now += 1
-        finally:
-            # Closed before any error is printed, so that the message is not drawn over it.
-            bar.close()
-        if s.iteration == 0 or s.best_iteration < 0:
-            raise ValueError(
-                f"total_steps {c.total_steps} leaves no PPO update "
-                f"(one needs {per_update} steps after {s.env_steps} already spent)"
-            )
-        return self.finish()
+    @property
+    def finished(self) -> bool:
+        """Whether the budget holds no further update."""
+        return self.state.env_steps + self.config.steps_per_update > self.config.total_steps
 
-    def _step(self, bar: Any) -> None:
-        """One update, its validation, metrics row and checkpoint."""
+    def absorb(self, rollout: Rollout) -> tuple[Rollout, dict[str, float]]:
+        """Count a fresh rollout of this seed, label it and let the algorithm prepare it."""
+        s = self.state
+        s.env_steps += rollout.steps
+        row: dict[str, float] = {"iteration": s.iteration + 1, "env_steps": s.env_steps}
+        rollout, prepared = self.algorithm.prepare(self.algorithm.label(rollout), s.iteration)
+        row.update(prepared)
+        row["reward_mean"] = float(rollout.rewards.mean())
+        row["terminated_fraction"] = float(rollout.terminated.float().mean())
+        return rollout, row
+
+    def conclude(self, row: dict[str, float], seconds: float) -> None:
+        """After the update: its validation, metrics row and checkpoint."""
         c, s = self.config, self.state
-        per_update = c.steps_per_update
-        start = time.perf_counter()
-        row = self._update()
-        s.wall_seconds += time.perf_counter() - start
+        s.iteration += 1
+        s.wall_seconds += seconds
         row["wall_seconds"] = s.wall_seconds
-        last = s.env_steps + per_update > c.total_steps
-        if s.iteration % c.eval_every == 0 or last:
+        if s.iteration % c.eval_every == 0 or self.finished:
             row["validation_mauc"] = self._validate()
             if row["validation_mauc"] < s.best_mauc:
                 s.best_mauc, s.best_iteration = row["validation_mauc"], s.iteration
@@ -301,37 +280,19 @@ class Trainer:
                 self.algorithm.save_best(self.run, extra)
         s.rows.append(row)
         self._write_metrics()
-        if s.iteration % c.checkpoint_every == 0 or last:
+        if s.iteration % c.checkpoint_every == 0 or self.finished:
             self._save_checkpoint()
-        bar.update(per_update)
         if self.on_progress is not None:
             self.on_progress(s.env_steps)
-        post = {"steps/s": f"{s.env_steps / max(s.wall_seconds, 1e-9):.3g}"}
-        validated = [r["validation_mauc"] for r in s.rows if "validation_mauc" in r]
-        if validated:
-            post["val MAUC"] = f"{validated[-1]:.3f}"
-            post["best"] = f"{s.best_mauc:.3f}"
-        bar.set_postfix(post)
 
-    def _update(self) -> dict[str, float]:
+    def check_trained(self) -> None:
+        """Refuse a run that ended without an update (so without a policy to evaluate)."""
         s = self.state
-        policy = self.algorithm.policy
-        try:
-            rollout = collect(self.env, policy, self.buffer, self.generators["actions"])
-        except NonFiniteAction:
-            raise RuntimeError(
-                f"training diverged: after {s.iteration} updates the policy's actions are no "
-                f"longer finite; {self.algorithm.divergence_hint()}"
-            ) from None
-        s.env_steps += rollout.steps
-        row: dict[str, float] = {"iteration": s.iteration + 1, "env_steps": s.env_steps}
-        rollout, prepared = self.algorithm.prepare(rollout, s.iteration)
-        row.update(prepared)
-        row["reward_mean"] = float(rollout.rewards.mean())
-        row["terminated_fraction"] = float(rollout.terminated.float().mean())
-        row.update(self.algorithm.update(rollout))
-        s.iteration += 1
-        return row
+        if s.iteration == 0 or s.best_iteration < 0:
+            raise ValueError(
+                f"total_steps {self.config.total_steps} leaves no PPO update (one needs "
+                f"{self.config.steps_per_update} steps after {s.env_steps} already spent)"
+            )
 
     def _write_metrics(self) -> None:
         frame = pd.DataFrame(self.state.rows)
@@ -413,6 +374,129 @@ class Trainer:
         return summary
 
 
+class SeedGroup:
+    """Trainers of one config up to the seed, at the same update, advanced together: one
+    collection over all their environments (:class:`~cac.sim.seeds.SeedEnvs`) and one
+    :meth:`~cac.algos.base.RolloutAlgorithm.update_all` per step. Every seed keeps its own
+    generators, validation, checkpoints and run directory."""
+
+    def __init__(self, trainers: Sequence[Trainer]) -> None:
+        first = trainers[0]
+        shape = replace(first.config, {"seed": 0})
+        for t in trainers[1:]:
+            other = replace(t.config, {"seed": 0})
+            if other != shape:
+                changes = config_diff(to_dict(shape), to_dict(other))
+                raise ValueError(
+                    f"seeds trained together need one config up to the seed ({changes[0]})"
+                )
+        self.trainers = list(trainers)
+        self.cls = type(first.algorithm)
+        self.env = SeedEnvs([t.env for t in self.trainers])
+        c, system = first.config.ppo, first.system
+        S = len(self.trainers)
+        self.buffer = RolloutBuffer(c.rollout_steps, S * c.num_envs, system.n, system.m)
+
+    def step(self) -> None:
+        """One update of every seed, its validation, metrics row and checkpoint."""
+        start = time.perf_counter()
+        trainers, algorithms = self.trainers, [t.algorithm for t in self.trainers]
+        try:
+            rollout = collect(
+                self.env,
+                [a.policy for a in algorithms],
+                self.buffer,
+                [t.generators["actions"] for t in trainers],
+                self.cls.learner_stack(algorithms),
+            )
+        except NonFiniteAction:
+            bad = [t for t in trainers if not _finite(t.algorithm.policy)] or trainers
+            which = (
+                ""
+                if len(trainers) == 1
+                else f" (seed {', '.join(str(t.config.seed) for t in bad)})"
+            )
+            raise RuntimeError(
+                f"training diverged: after {trainers[0].state.iteration} updates the policy's "
+                f"actions are no longer finite{which}; {bad[0].algorithm.divergence_hint()}"
+            ) from None
+        self.env.scatter()
+        absorbed = [
+            t.absorb(r) for t, r in zip(trainers, split(rollout, len(trainers)), strict=True)
+        ]
+        stats = self.cls.update_all(algorithms, [r for r, _ in absorbed])
+        # Wall-clock figures of a seed are those of its group: what one waited for it.
+        seconds = time.perf_counter() - start
+        for t, (_, row), figures in zip(trainers, absorbed, stats, strict=True):
+            row.update(figures)
+            t.conclude(row, seconds)
+
+
+def _finite(policy: Any) -> bool:
+    return all(bool(torch.isfinite(p).all()) for p in policy.parameters())
+
+
+def train_together(
+    trainers: Sequence[Trainer], max_updates: int | None = None, progress: bool = True
+) -> list[dict[str, Any]]:
+    """Train seeds of one config to their budget together (or ``max_updates`` more group
+    steps, to simulate an interruption), then evaluate each on the test bank; releases every
+    run directory when it returns. Seeds resumed at different updates (a run killed between
+    two seeds' checkpoints) are brought level first, the ones behind stepping on their own."""
+    for t in trainers:
+        if not t._lock.held:
+            raise RuntimeError(f"this trainer has released {t.out}; build a new one to resume")
+    try:
+        first = trainers[0].config
+        seeds = ", ".join(str(t.config.seed) for t in trainers)
+        bar = tqdm(
+            total=sum(t.config.total_steps for t in trainers),
+            initial=sum(t.state.env_steps for t in trainers),
+            unit="step",
+            unit_scale=True,
+            desc=f"{first.algo} {first.system} seed{'s' if len(trainers) > 1 else ''} {seeds}",
+            disable=not progress,
+        )
+        group: SeedGroup | None = None
+        done_now = 0
+        try:
+            with num_threads(first.threads):
+                while pending := [t for t in trainers if not t.finished]:
+                    if max_updates is not None and done_now >= max_updates:
+                        return [
+                            {"interrupted": True, "iteration": t.state.iteration} for t in trainers
+                        ]
+                    low = min(t.state.iteration for t in pending)
+                    members = [t for t in pending if t.state.iteration == low]
+                    if group is None or group.trainers != members:
+                        group = SeedGroup(members)
+                    before = sum(t.state.env_steps for t in members)
+                    group.step()
+                    done_now += 1
+                    bar.update(sum(t.state.env_steps for t in members) - before)
+                    bar.set_postfix(_postfix(trainers))
+        finally:
+            # Closed before any error is printed, so that the message is not drawn over it.
+            bar.close()
+        for t in trainers:
+            t.check_trained()
+        return [t.finish() for t in trainers]
+    finally:
+        for t in trainers:
+            t.close()
+
+
+def _postfix(trainers: Sequence[Trainer]) -> dict[str, str]:
+    states = [t.state for t in trainers]
+    wall = max(s.wall_seconds for s in states)
+    post = {"steps/s": f"{sum(s.env_steps for s in states) / max(wall, 1e-9):.3g}"}
+    validated = [[r["validation_mauc"] for r in s.rows if "validation_mauc" in r] for s in states]
+    if all(validated):
+        post["val MAUC"] = f"{np.mean([v[-1] for v in validated]):.3f}"
+        post["best"] = f"{np.mean([s.best_mauc for s in states]):.3f}"
+    return post
+
+
 def fit_run(
     config: TrainConfig,
     out: str | Path,
@@ -480,3 +564,40 @@ def train(
         )
         return trainer.train()
     return fit_run(config, out, resume=resume, progress=progress, log=log, force=force)
+
+
+def train_seeds(
+    configs: Sequence[TrainConfig],
+    outs: Sequence[str | Path],
+    resume: bool = False,
+    progress: bool = True,
+    log: Log = print,
+    force: bool = False,
+    on_progress: Sequence[Progress] | None = None,
+) -> list[dict[str, Any]]:
+    """Train configs that differ only in their seed, each into its own run directory, in one
+    process: a rollout algorithm's seeds step and update as one batch (:class:`SeedGroup`),
+    a fitted one's run one after the other. Returns the summaries in the order given."""
+    if len(configs) != len(outs) or not configs:
+        raise ValueError("train_seeds needs one output directory per config, and a config")
+    if len({str(Path(o).resolve()) for o in outs}) != len(outs):
+        raise ValueError("every seed needs its own output directory")
+    hooks = list(on_progress) if on_progress is not None else [None] * len(configs)
+    if not issubclass(algorithm_class(configs[0].algo), RolloutAlgorithm):
+        return [
+            fit_run(c, o, resume=resume, progress=progress, log=log, force=force)
+            for c, o in zip(configs, outs, strict=True)
+        ]
+    trainers: list[Trainer] = []
+    try:
+        for c, o, hook in zip(configs, outs, hooks, strict=True):
+            trainers.append(
+                Trainer(
+                    c, o, resume=resume, progress=progress, log=log, force=force, on_progress=hook
+                )
+            )
+    except BaseException:
+        for t in trainers:
+            t.close()
+        raise
+    return train_together(trainers, progress=progress)

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Sequence
+from typing import Any, cast
 
 from cac.algos.base import Generators, RolloutAlgorithm, check_trained_for
 from cac.algos.config import TrainConfig
@@ -13,7 +14,8 @@ from cac.models.policy import (
     load_policy,
     save_policy,
 )
-from cac.rl.ppo import PPO
+from cac.rl.ppo import PPO, ppo_update, stack_of
+from cac.rl.stack import LearnerStack
 from cac.rl.storage import Rollout
 from cac.rundir import RunPaths
 from cac.systems.base import ControlAffineSystem
@@ -33,7 +35,20 @@ class PPOAlgorithm(RolloutAlgorithm):
         self.ppo = PPO(self.policy, Critic(system, c.critic_hidden), c)
 
     def update(self, rollout: Rollout) -> dict[str, float]:
-        return self.ppo.update(rollout, self.generators["ppo"])
+        return self.update_all([self], [rollout])[0]
+
+    @classmethod
+    def learner_stack(cls, algorithms: Sequence[RolloutAlgorithm]) -> LearnerStack:
+        return stack_of([cast(PPOAlgorithm, a).ppo for a in algorithms])
+
+    @classmethod
+    def update_all(
+        cls, algorithms: Sequence[RolloutAlgorithm], rollouts: Sequence[Rollout]
+    ) -> list[dict[str, float]]:
+        learners = [cast(PPOAlgorithm, a) for a in algorithms]
+        return ppo_update(
+            [a.ppo for a in learners], rollouts, [a.generators["ppo"] for a in learners]
+        )
 
     def state_dict(self) -> dict[str, Any]:
         return {"ppo": self.ppo.state_dict()}

@@ -1,9 +1,11 @@
 """Run many training jobs: a local process pool by default, or a Ray cluster.
 
-Each job is one ``cac train`` run in its own directory ``OUT/runs/SYSTEM/METHOD/seedS``. The
-sweep is resumable: a job whose directory holds ``summary.json`` is skipped, one with a
-checkpoint continues from it. A failing job is recorded with its error and does not stop the
-others. ``OUT/sweep.json`` lists every job with its status.
+Each job is one ``cac train`` run in its own directory ``OUT/runs/SYSTEM/METHOD/seedS``; a
+worker trains several seeds of one (system, method) in one process as one batch
+(:func:`batches`, :func:`cac.algos.loop.train_seeds`). The sweep is resumable: a job whose
+directory holds ``summary.json`` is skipped, one with a checkpoint continues from it. A failing
+job is recorded with its error and does not stop the others (a batch in which one seed fails
+goes on seed by seed). ``OUT/sweep.json`` lists every job with its status.
 
 Progress is one bar over the env-steps of all jobs (:class:`SweepProgress`) with a status line
 per job. Local workers report their env-steps after every update through a queue; the Ray
@@ -129,41 +131,102 @@ def check_existing(jobs: Sequence[Job], force: bool = False) -> list[str]:
     return moved
 
 
-def run_job(job: Job, on_progress: Callable[[int], None] | None = None) -> dict[str, Any]:
-    """Run one job in this process (one torch thread) and report its status; never raises.
+def batches(jobs: Sequence[Job], together: int) -> list[list[Job]]:
+    """``jobs`` in groups of at most ``together`` seeds of one (system, method), each trained
+    in one process as one batch (:func:`cac.algos.loop.train_seeds`)."""
+    if together < 1:
+        raise ValueError(f"seeds trained together must be at least 1, got {together}")
+    cells: dict[tuple[str, str], list[Job]] = {}
+    for job in jobs:
+        cells.setdefault((job.system, job.method), []).append(job)
+    return [
+        cell[i : i + together] for cell in cells.values() for i in range(0, len(cell), together)
+    ]
 
-    ``on_progress`` is told 0 when training starts, then the env-steps done after every update.
+
+def auto_together(jobs: Sequence[Job], workers: int, limit: int = 10) -> int:
+    """Seeds per process: the cells' seeds split evenly into enough batches to keep
+    ``workers`` busy, at most ``limit`` in one."""
+    cells = len({(j.system, j.method) for j in jobs}) or 1
+    per_cell = max(1, -(-len(jobs) // cells))
+    per_cell_batches = -(-workers // cells)
+    return max(1, min(limit, -(-per_cell // per_cell_batches)))
+
+
+def run_job(job: Job, on_progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """Run one job in this process (one torch thread) and report its status; never raises."""
+    return run_jobs([job], [on_progress] if on_progress is not None else None)[0]
+
+
+def run_jobs(
+    jobs: Sequence[Job], on_progress: Sequence[Callable[[int], None]] | None = None
+) -> list[dict[str, Any]]:
+    """Run seeds of one (system, method) in this process, together as one batch (one torch
+    thread), and report each job's status; never raises. A job whose directory holds
+    ``summary.json`` is skipped; one with a checkpoint continues from it.
+
+    ``on_progress[i]`` is told 0 when training starts, then job i's env-steps after every
+    update.
     """
     import json
 
     import torch
 
     torch.set_num_threads(1)
-    out = Path(job.out)
-    record: dict[str, Any] = asdict(job)
-    summary_path = out / "summary.json"
-    if summary_path.is_file():
-        return {**record, "status": "skipped", "summary": json.loads(summary_path.read_text())}
+    hooks = list(on_progress) if on_progress is not None else [None] * len(jobs)
+    records: list[dict[str, Any]] = [asdict(job) for job in jobs]
+    todo = []
+    for i, job in enumerate(jobs):
+        summary_path = Path(job.out) / "summary.json"
+        if summary_path.is_file():
+            records[i].update(status="skipped", summary=json.loads(summary_path.read_text()))
+        else:
+            todo.append(i)
     start = time.perf_counter()
     try:
-        from cac.algos.loop import train
+        from cac.algos.loop import train_seeds
 
-        config = job.config()
-        resume = (out / "config.json").is_file()
-        if on_progress is not None:
-            on_progress(0)
-        summary = train(
-            config, out, resume=resume, progress=False, log=lambda m: None, on_progress=on_progress
+        configs = [jobs[i].config() for i in todo]
+        resumed = [(Path(jobs[i].out) / "config.json").is_file() for i in todo]
+        for i in todo:
+            hook = hooks[i]
+            if hook is not None:
+                hook(0)
+        summaries = (
+            train_seeds(
+                configs,
+                [jobs[i].out for i in todo],
+                resume=True,
+                progress=False,
+                log=lambda m: None,
+                on_progress=[h if h is not None else _ignore for h in (hooks[i] for i in todo)],
+            )
+            if todo
+            else []
         )
-        record.update(status="resumed" if resume else "done", summary=summary)
-    except Exception as e:  # a failing job is reported, the others go on
-        record.update(
-            status="failed",
-            error=f"{type(e).__name__}: {e}",
-            traceback=traceback.format_exc(limit=8),
-        )
-    record["seconds"] = time.perf_counter() - start
-    return record
+        for i, again, summary in zip(todo, resumed, summaries, strict=True):
+            records[i].update(status="resumed" if again else "done", summary=summary)
+    except Exception as e:  # a failing batch is reported, the other batches go on
+        if len(todo) > 1:
+            # One seed's failure (a diverged policy) must not cost the others: each goes on
+            # alone from its last checkpoint.
+            return [
+                run_job(job, hooks[i]) if i in todo else records[i] for i, job in enumerate(jobs)
+            ]
+        for i in todo:
+            records[i].update(
+                status="failed",
+                error=f"{type(e).__name__}: {e}",
+                traceback=traceback.format_exc(limit=8),
+            )
+    seconds = time.perf_counter() - start
+    for i in todo:
+        records[i]["seconds"] = seconds
+    return records
+
+
+def _ignore(_: int) -> None:
+    return None
 
 
 def die_with_parent(parent: int, poll_seconds: float = 1.0) -> None:
@@ -283,14 +346,18 @@ def _start_worker(parent: int, reports: Any) -> None:
     _REPORTS = reports
 
 
-def _run_reporting(job: Job) -> dict[str, Any]:
-    """:func:`run_job` in a local worker, its progress put on the sweep's queue."""
+def _run_reporting(jobs: list[Job]) -> list[dict[str, Any]]:
+    """:func:`run_jobs` in a local worker, its progress put on the sweep's queue."""
     reports = _REPORTS
-    return run_job(job, lambda steps: reports.put((job.out, steps)))
+
+    def hook(out: str) -> Callable[[int], None]:
+        return lambda steps: reports.put((out, steps))
+
+    return run_jobs(jobs, [hook(job.out) for job in jobs])
 
 
 def _local(
-    jobs: list[Job], workers: int, on_report: Callable[[str, int], None]
+    groups: list[list[Job]], workers: int, on_report: Callable[[str, int], None]
 ) -> Iterable[dict[str, Any]]:
     # spawn: a fresh interpreter per worker, so no torch thread pool is inherited by fork.
     # Workers read the thread variables at start-up; the caller's are restored afterwards.
@@ -316,12 +383,12 @@ def _local(
             initializer=_start_worker,
             initargs=(os.getpid(), reports),
         ) as pool:
-            pending = {pool.submit(_run_reporting, job) for job in jobs}
+            pending = {pool.submit(_run_reporting, group) for group in groups}
             while pending:
                 done, pending = wait(pending, timeout=REPORT_SECONDS, return_when=FIRST_COMPLETED)
                 drain()
                 for future in done:
-                    yield future.result()
+                    yield from future.result()
     finally:
         reports.close()
         for k, v in saved.items():
@@ -331,7 +398,7 @@ def _local(
                 os.environ[k] = v
 
 
-def _ray(jobs: list[Job], workers: int, address: str | None) -> Iterable[dict[str, Any]]:
+def _ray(groups: list[list[Job]], workers: int, address: str | None) -> Iterable[dict[str, Any]]:
     try:
         import ray
     except ImportError:
@@ -344,12 +411,12 @@ def _ray(jobs: list[Job], workers: int, address: str | None) -> Iterable[dict[st
             ray.init(address=address)
         else:
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
-    remote = ray.remote(num_cpus=1, runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})(run_job)
-    pending = [remote.remote(job) for job in jobs]
+    remote = ray.remote(num_cpus=1, runtime_env={"env_vars": {"OMP_NUM_THREADS": "1"}})(run_jobs)
+    pending = [remote.remote(group) for group in groups]
     try:
         while pending:
             ready, pending = ray.wait(pending, num_returns=1)
-            yield ray.get(ready[0])
+            yield from ray.get(ready[0])
     finally:
         if started:
             ray.shutdown()
@@ -364,8 +431,12 @@ def run_sweep(
     progress: bool = True,
     on_result: Callable[[dict[str, Any]], None] | None = None,
     force: bool = False,
+    together: int | None = None,
 ) -> list[dict[str, Any]]:
     """Run ``jobs`` on ``backend``; writes ``OUT/sweep.json`` after every finished job.
+
+    Each worker trains up to ``together`` seeds of one (system, method) in one process, as
+    one batch (default: :func:`auto_together`, as many as keep every worker busy, at most 10).
 
     Existing runs are checked against the jobs first (:func:`check_existing`; ``force``
     moves stale ones aside). With ``progress``, a :class:`SweepProgress` bar and status lines
@@ -378,11 +449,12 @@ def run_sweep(
     check_existing(jobs, force)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    groups = batches(jobs, together if together is not None else auto_together(jobs, workers))
     board = SweepProgress(jobs, f"sweep ({backend})", enabled=progress)
     if backend == "local":
-        stream = _local(jobs, workers, board.advance)
+        stream = _local(groups, workers, board.advance)
     else:
-        stream = _ray(jobs, workers, address)
+        stream = _ray(groups, workers, address)
     results: list[dict[str, Any]] = []
     start = time.perf_counter()
     for result in stream:
@@ -395,6 +467,7 @@ def run_sweep(
             {
                 "backend": backend,
                 "workers": workers,
+                "seeds_together": max(len(g) for g in groups),
                 "seconds": time.perf_counter() - start,
                 "jobs": len(jobs),
                 "results": sorted(results, key=lambda r: r["out"]),

@@ -1,20 +1,26 @@
 """Proximal policy optimisation over the batched simulator (SPEC §8; paper Table 2).
 
 One implementation, used unchanged by the PPO baseline and by CAC: they differ only in the
-environment's reward function (and CAC's metric updates between PPO updates).
+reward function (and CAC's metric updates between PPO updates). It trains S seeds at once
+(issue 14): :func:`collect` steps S·N environments, seed s's policy acting in environments
+[sN, (s+1)N), and :func:`ppo_update` updates S learners of one :class:`LearnerStack` in one
+batched pass, each with its own minibatches, KL early stop, gradient clipping and Adam state.
+A single run is the case S = 1.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple, cast
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from cac.models.policy import Critic, FeedbackPolicy, GaussianPolicy
 from cac.rl.gae import gae
+from cac.rl.stack import LearnerStack
 from cac.rl.storage import Rollout, RolloutBuffer
 from cac.sim.tracking import Observation, TrackingEnv
 
@@ -80,18 +86,42 @@ def _gaussian_entropy(log_std: Tensor) -> Tensor:
 
 def collect(
     env: TrackingEnv,
-    policy: FeedbackPolicy,
+    policies: Sequence[FeedbackPolicy],
     buffer: RolloutBuffer,
-    generator: torch.Generator,
+    generators: Sequence[torch.Generator],
+    stack: LearnerStack | None = None,
 ) -> Rollout:
-    """Fill ``buffer`` with T steps of every environment, sampling δu ~ π(· | obs)."""
+    """Fill ``buffer`` with T steps of ``env``'s S·N environments, sampling δu ~ π_s(· | obs)
+    in seed s's environments [sN, (s+1)N) with noise from ``generators[s]``.
+
+    ``stack``, when it holds exactly ``policies``, computes their means in one batched pass.
+    """
+    S = len(policies)
+    if S != len(generators) or env.num_envs % S:
+        raise ValueError(f"{env.num_envs} environments do not split into {S} seeds")
+    N, m = env.num_envs // S, buffer.actions.shape[-1]
+    if stack is not None and (
+        stack.size != S or any(p is not q for p, (q, _) in zip(policies, stack.pairs, strict=True))
+    ):
+        raise ValueError("the learner stack does not hold these policies")
     obs = env.observation()
     with torch.no_grad():
-        std = policy.std()
-        log_std = std.log()
+        if stack is not None:
+            log_std = stack.log_std()
+        else:
+            log_std = torch.stack([p.std() for p in policies]).log()
+        log_std = log_std.repeat_interleave(N, dim=0)
+        std = log_std.exp()
         for t in range(buffer.capacity):
-            mean = policy.mean(*obs)
-            action = mean + std * torch.randn(mean.shape, generator=generator)
+            if stack is not None:
+                seeds = Observation(*(f.view(S, N, -1) for f in obs))
+                mean = stack.mean(stack.features(seeds)).reshape(S * N, m)
+            else:
+                mean = torch.cat(
+                    [p.mean(*(f[s * N : (s + 1) * N] for f in obs)) for s, p in enumerate(policies)]
+                )
+            noise = torch.cat([torch.randn((N, m), generator=g) for g in generators])
+            action = mean + std * noise
             log_prob = _gaussian_log_prob(action, mean, log_std)
             out = env.step(action)
             buffer.store(
@@ -101,12 +131,31 @@ def collect(
     return buffer.rollout()
 
 
+def split(rollout: Rollout, seeds: int) -> list[Rollout]:
+    """The rollouts (T, N, …) of each of ``seeds`` consecutive blocks of environments."""
+    N = rollout.rewards.shape[1] // seeds
+
+    def part(t: Tensor, s: int) -> Tensor:
+        return t[:, s * N : (s + 1) * N]
+
+    def block(s: int) -> Rollout:
+        obs, final = (
+            Observation(*(part(f, s) for f in o)) for o in (rollout.obs, rollout.final_obs)
+        )
+        rest = (part(t, s) for t in rollout[2:])
+        return Rollout(obs, final, *rest)
+
+    return [block(s) for s in range(seeds)]
+
+
 def flatten(obs: Observation) -> Observation:
     """(T, N, ·) fields → (T·N, ·)."""
     return Observation(*(f.reshape(-1, f.shape[-1]) for f in obs))
 
 
 class PPOLosses(NamedTuple):
+    """Per seed: (S,) each."""
+
     policy: Tensor
     """Clipped surrogate, to minimise."""
     value: Tensor
@@ -120,129 +169,184 @@ class PPOLosses(NamedTuple):
 
 
 def ppo_losses(
-    policy: GaussianPolicy,
-    critic: Critic,
-    obs: Observation,
+    mean: Tensor,
+    log_std: Tensor,
+    values: Tensor,
     actions: Tensor,
     old_log_probs: Tensor,
     advantages: Tensor,
     returns: Tensor,
     clip: float,
 ) -> PPOLosses:
-    """The PPO losses on a flat minibatch (obs fields (B, ·), the rest (B,) or (B, m))."""
-    mean = policy.mean(*obs)
-    log_std = policy.std().log()
-    log_probs = _gaussian_log_prob(actions, mean, log_std)
+    """The PPO losses of S seeds' minibatches of B samples.
+
+    mean, actions: (S, B, m); log_std: (S, m); values, old_log_probs, advantages, returns:
+    (S, B).
+    """
+    log_probs = _gaussian_log_prob(actions, mean, log_std.unsqueeze(1))
     log_ratio = log_probs - old_log_probs
     ratio = log_ratio.exp()
     surrogate = torch.minimum(ratio * advantages, ratio.clamp(1 - clip, 1 + clip) * advantages)
-    value = 0.5 * (critic(obs) - returns).pow(2).mean()
+    value = 0.5 * (values - returns).pow(2).mean(1)
     with torch.no_grad():
-        approx_kl = ((ratio - 1) - log_ratio).mean()
-        clip_fraction = ((ratio - 1).abs() > clip).float().mean()
-    return PPOLosses(-surrogate.mean(), value, _gaussian_entropy(log_std), approx_kl, clip_fraction)
+        approx_kl = ((ratio - 1) - log_ratio).mean(1)
+        clip_fraction = ((ratio - 1).abs() > clip).float().mean(1)
+    return PPOLosses(
+        -surrogate.mean(1), value, _gaussian_entropy(log_std), approx_kl, clip_fraction
+    )
 
 
 class PPO:
-    """Actor, critic and their optimisers, updated from rollouts of the batched simulator."""
+    """One seed's actor, critic and Adam state, updated from rollouts of the batched simulator.
+
+    The parameters and optimiser state live in a row of a :class:`LearnerStack`: its own stack
+    of one until :func:`ppo_update` is given several learners, which then share one.
+    """
 
     def __init__(self, policy: GaussianPolicy, critic: Critic, config: PPOConfig) -> None:
         self.policy, self.critic, self.config = policy, critic, config
-        self.actor_optimiser = torch.optim.Adam(policy.parameters(), lr=config.lr_actor)
-        self.critic_optimiser = torch.optim.Adam(critic.parameters(), lr=config.lr_critic)
-
-    def advantages(self, rollout: Rollout) -> tuple[Tensor, Tensor]:
-        """GAE advantages and returns (T, N) under the current critic."""
-        T, N = rollout.rewards.shape
-        with torch.no_grad():
-            values = self.critic(flatten(rollout.obs)).reshape(T, N)
-            next_values = self.critic(flatten(rollout.final_obs)).reshape(T, N)
-        c = self.config
-        advantages, returns = gae(
-            rollout.rewards,
-            values,
-            next_values,
-            rollout.terminated,
-            rollout.done,
-            c.gamma,
-            c.gae_lambda,
-        )
-        return advantages, returns
+        self.stack = LearnerStack([(policy, critic)], (config.lr_actor, config.lr_critic))
+        self.row = 0
 
     def update(self, rollout: Rollout, generator: torch.Generator) -> dict[str, float]:
         """K epochs of minibatch steps on ``rollout``; stops early past the target KL."""
-        c = self.config
-        advantages, returns = self.advantages(rollout)
-        obs = flatten(rollout.obs)
-        actions = rollout.actions.reshape(-1, rollout.actions.shape[-1])
-        old_log_probs = rollout.log_probs.reshape(-1)
-        advantages, returns = advantages.reshape(-1), returns.reshape(-1)
-        size = old_log_probs.shape[0]
-        batch = min(c.minibatch_size, size)
-        totals = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0}
-        totals["clip_fraction"] = 0.0
-        steps, stopped = 0, False
-        for _ in range(c.epochs):
-            order = torch.randperm(size, generator=generator)
-            for start in range(0, size - batch + 1, batch):
-                idx = order[start : start + batch]
-                adv = advantages[idx]
-                adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-                mb_obs = Observation(*(f[idx] for f in obs))
-                losses = ppo_losses(
-                    self.policy,
-                    self.critic,
-                    mb_obs,
-                    actions[idx],
-                    old_log_probs[idx],
-                    adv,
-                    returns[idx],
-                    c.clip,
-                )
-                if float(losses.approx_kl) > c.target_kl:
-                    stopped = True
-                    break
-                actor_loss = losses.policy - c.entropy_coef * losses.entropy
-                self.actor_optimiser.zero_grad(set_to_none=True)
-                self.critic_optimiser.zero_grad(set_to_none=True)
-                (actor_loss + losses.value).backward()
-                nn.utils.clip_grad_norm_(self.policy.parameters(), c.max_grad_norm)
-                nn.utils.clip_grad_norm_(self.critic.parameters(), c.max_grad_norm)
-                self.actor_optimiser.step()
-                self.critic_optimiser.step()
-                steps += 1
-                for name, value in zip(
-                    ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction"),
-                    losses,
-                    strict=True,
-                ):
-                    totals[name] += float(value.detach())
-            if stopped:
-                break
-        stats = {name: value / max(steps, 1) for name, value in totals.items()}
-        stats.update(minibatch_steps=float(steps), kl_stopped=float(stopped))
-        stats["explained_variance"] = _explained_variance(self, rollout, returns)
-        return stats
+        return ppo_update([self], [rollout], [generator])[0]
 
     def state_dict(self) -> dict[str, object]:
         return {
-            "policy": self.policy.state_dict(),
-            "critic": self.critic.state_dict(),
-            "actor_optimiser": self.actor_optimiser.state_dict(),
-            "critic_optimiser": self.critic_optimiser.state_dict(),
+            "policy": {k: v.detach().clone() for k, v in self.policy.state_dict().items()},
+            "critic": {k: v.detach().clone() for k, v in self.critic.state_dict().items()},
+            "actor_optimiser": self.stack.optimiser_state(self.row, 0),
+            "critic_optimiser": self.stack.optimiser_state(self.row, 1),
         }
 
     def load_state_dict(self, state: dict[str, object]) -> None:
-        # Each entry is the state dict that :meth:`state_dict` wrote for it.
+        # Each entry is the state dict that :meth:`state_dict` wrote for it (or, for the
+        # optimisers, torch.optim.Adam's, which older checkpoints hold).
         self.policy.load_state_dict(cast(dict[str, Any], state["policy"]))
         self.critic.load_state_dict(cast(dict[str, Any], state["critic"]))
-        self.actor_optimiser.load_state_dict(cast(dict[str, Any], state["actor_optimiser"]))
-        self.critic_optimiser.load_state_dict(cast(dict[str, Any], state["critic_optimiser"]))
+        self.stack.load_optimiser(self.row, 0, cast(dict[str, Any], state["actor_optimiser"]))
+        self.stack.load_optimiser(self.row, 1, cast(dict[str, Any], state["critic_optimiser"]))
 
 
-def _explained_variance(ppo: PPO, rollout: Rollout, returns: Tensor) -> float:
-    """1 − Var[R − V] / Var[R] of the updated critic on the rollout."""
+def stack_of(learners: Sequence[PPO]) -> LearnerStack:
+    """The stack whose rows are ``learners`` in order, built (moving their state) if needed."""
+    first = learners[0].stack
+    if first.size == len(learners) and all(
+        p.stack is first and p.row == i for i, p in enumerate(learners)
+    ):
+        return first
+    config = learners[0].config
+    if any(p.config != config for p in learners):
+        raise ValueError("learners trained together need one PPO config")
+    stack = LearnerStack.from_stacks([(p.stack, p.row) for p in learners])
+    for i, p in enumerate(learners):
+        p.stack, p.row = stack, i
+    return stack
+
+
+def _stacked(fields: Sequence[Tensor]) -> Tensor:
+    """S tensors (T, N, ·) or (T, N) → (S, T·N, ·) or (S, T·N)."""
+    return torch.stack([f.reshape(f.shape[0] * f.shape[1], *f.shape[2:]) for f in fields])
+
+
+def ppo_update(
+    learners: Sequence[PPO],
+    rollouts: Sequence[Rollout],
+    generators: Sequence[torch.Generator],
+) -> list[dict[str, float]]:
+    """K epochs of minibatch steps of each learner on its rollout, all S in one batched pass.
+
+    Each seed draws its minibatch order from its own generator and stops at its own KL target
+    (a stopped seed takes no further step and draws nothing more); its statistics are those a
+    run of that seed alone reports.
+    """
+    stack = stack_of(learners)
+    c = learners[0].config
+    S = len(learners)
+    T, N = rollouts[0].rewards.shape
+    L = T * N
+    obs = Observation(*(_stacked([r.obs[i] for r in rollouts]) for i in range(4)))
+    final = Observation(*(_stacked([r.final_obs[i] for r in rollouts]) for i in range(4)))
+    actions = _stacked([r.actions for r in rollouts])
+    old_log_probs = _stacked([r.log_probs for r in rollouts])
     with torch.no_grad():
-        values = ppo.critic(flatten(rollout.obs))
-    var = returns.var()
-    return float(1 - (returns - values).var() / var) if var > 0 else float("nan")
+        # The encoder is fixed: the features of the rollout serve every epoch.
+        both = stack.features(Observation(*(torch.cat(p, 1) for p in zip(obs, final, strict=True))))
+        features = both[:, :L]
+        values_both = stack.value(both)
+
+    def to_tn(t: Tensor) -> Tensor:  # (S, T·N) → (T, S·N), the layout of gae()
+        return t.reshape(S, T, N).permute(1, 0, 2).reshape(T, S * N)
+
+    def from_tn(t: Tensor) -> Tensor:
+        return t.reshape(T, S, N).permute(1, 0, 2).reshape(S, L)
+
+    terminated = torch.cat([r.terminated for r in rollouts], 1)
+    done = torch.cat([r.done for r in rollouts], 1)
+    rewards = torch.cat([r.rewards for r in rollouts], 1)
+    adv_tn, ret_tn = gae(
+        rewards,
+        to_tn(values_both[:, :L]),
+        to_tn(values_both[:, L:]),
+        terminated,
+        done,
+        c.gamma,
+        c.gae_lambda,
+    )
+    advantages, returns = from_tn(adv_tn), from_tn(ret_tn)
+    batch = min(c.minibatch_size, L)
+    rows = torch.arange(S).unsqueeze(1)
+    identity = torch.arange(L)
+    active, stopped = [True] * S, [False] * S
+    steps = torch.zeros(S)
+    totals = torch.zeros(len(PPOLosses._fields), S)
+    for _ in range(c.epochs):
+        if not any(active):
+            break
+        order = torch.stack(
+            [
+                torch.randperm(L, generator=g) if a else identity
+                for g, a in zip(generators, active, strict=True)
+            ]
+        )
+        for start in range(0, L - batch + 1, batch):
+            idx = order[:, start : start + batch]
+            f = features[rows, idx]
+            adv = advantages[rows, idx]
+            adv = (adv - adv.mean(1, keepdim=True)) / (adv.std(1, keepdim=True) + 1e-8)
+            losses = ppo_losses(
+                stack.mean(f),
+                stack.log_std(),
+                stack.value(f),
+                actions[rows, idx],
+                old_log_probs[rows, idx],
+                adv,
+                returns[rows, idx],
+                c.clip,
+            )
+            for s, over in enumerate((losses.approx_kl > c.target_kl).tolist()):
+                if active[s] and over:
+                    active[s], stopped[s] = False, True
+            if not any(active):
+                break
+            mask = torch.tensor(active, dtype=torch.float32)
+            objective = losses.policy - c.entropy_coef * losses.entropy + losses.value
+            grads = stack.gradients((mask * objective).sum())
+            stack.clip_(grads, c.max_grad_norm)
+            stack.adam_step_(grads, None if all(active) else mask.bool())
+            steps += mask
+            totals += mask * torch.stack([v.detach() for v in losses])
+    means = totals / steps.clamp(min=1)
+    with torch.no_grad():
+        values = stack.value(features)
+    var = returns.var(1)
+    explained = 1 - (returns - values).var(1) / var
+    stats = []
+    for s in range(S):
+        row = {name: float(means[i, s]) for i, name in enumerate(PPOLosses._fields)}
+        row["policy_loss"], row["value_loss"] = row.pop("policy"), row.pop("value")
+        row.update(minibatch_steps=float(steps[s]), kl_stopped=float(stopped[s]))
+        row["explained_variance"] = float(explained[s]) if var[s] > 0 else float("nan")
+        stats.append(row)
+    return stats

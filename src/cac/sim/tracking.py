@@ -217,6 +217,10 @@ class TrackingEnv:
         i, self._next_start = self._next_start, self._next_start + count
         return _Starts(*(t[i : i + count] for t in self._starts))
 
+    def _restarts(self, idx: Tensor) -> _Starts:
+        """The new episodes of the finished environments ``idx`` (ascending)."""
+        return self._draw_starts(idx.shape[0])
+
     def _begin(self, starts: _Starts) -> Observation:
         k = torch.zeros_like(starts.ref)
         self.state = SimState(starts.x0, k, starts.ref, starts.length)
@@ -300,7 +304,7 @@ class TrackingEnv:
         done = tr.terminated | tr.truncated
         if self.autoreset and bool(done.any()):
             idx = done.nonzero().flatten()
-            new = self._draw_starts(idx.shape[0])
+            new = self._restarts(idx)
             x, x_ref, u_ref = state.x.clone(), tr.x_ref.clone(), tr.u_ref.clone()
             ref, length = state.ref.clone(), state.length.clone()
             x[idx], x_ref[idx], u_ref[idx] = new.x0, new.x_ref0, new.u_ref0

@@ -105,23 +105,25 @@ def collect(
     ):
         raise ValueError("the learner stack does not hold these policies")
     obs = env.observation()
+    T = buffer.capacity
     with torch.no_grad():
         if stack is not None:
             log_std = stack.log_std()
+            mean_of = stack.frozen_mean()
         else:
             log_std = torch.stack([p.std() for p in policies]).log()
         log_std = log_std.repeat_interleave(N, dim=0)
         std = log_std.exp()
-        for t in range(buffer.capacity):
+        # The rollout's noise, one draw per seed: (T, S·N, m).
+        noise = torch.cat([torch.randn((T, N, m), generator=g) for g in generators], dim=1)
+        for t in range(T):
             if stack is not None:
-                seeds = Observation(*(f.view(S, N, -1) for f in obs))
-                mean = stack.mean(stack.features(seeds)).reshape(S * N, m)
+                mean = mean_of(Observation(*(f.view(S, N, -1) for f in obs))).reshape(S * N, m)
             else:
                 mean = torch.cat(
                     [p.mean(*(f[s * N : (s + 1) * N] for f in obs)) for s, p in enumerate(policies)]
                 )
-            noise = torch.cat([torch.randn((N, m), generator=g) for g in generators])
-            action = mean + std * noise
+            action = mean + std * noise[t]
             log_prob = _gaussian_log_prob(action, mean, log_std)
             out = env.step(action)
             buffer.store(

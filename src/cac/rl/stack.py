@@ -16,7 +16,7 @@ per seed and per network, and optimiser state that reads and writes the format o
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -162,6 +162,31 @@ class LearnerStack:
         """μ: (S, B, m), the policies' mean δu."""
         policy = self.pairs[0][0]
         return policy.encoder.u_scale * self._mlp(0, policy.net, features)
+
+    def frozen_mean(self) -> Callable[[Observation], Tensor]:
+        """μ of observation fields (S, N, ·) → (S, N, m) with today's parameters, for a
+        collection during which they do not change: the weights are transposed into
+        contiguous copies once, not at every step."""
+        policy = self.pairs[0][0]
+        layers: list[tuple[Tensor, Tensor] | nn.Module] = []
+        with torch.no_grad():
+            for index, layer in enumerate(policy.net):
+                if isinstance(layer, nn.Linear):
+                    weight = self._by_name[(0, f"net.{index}.weight")]
+                    bias = self._by_name[(0, f"net.{index}.bias")]
+                    layers.append(
+                        (weight.detach().transpose(1, 2).contiguous(), bias.detach().unsqueeze(1))
+                    )
+                else:
+                    layers.append(layer)
+
+        def mean(obs: Observation) -> Tensor:
+            h = policy.encoder(*obs)
+            for layer in layers:
+                h = torch.baddbmm(layer[1], h, layer[0]) if isinstance(layer, tuple) else layer(h)
+            return policy.encoder.u_scale * h
+
+        return mean
 
     def log_std(self) -> Tensor:
         """log σ of δu: (S, m)."""

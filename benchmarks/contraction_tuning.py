@@ -2,6 +2,7 @@
 fixed-metric control (SPEC §13.1–§13.2).
 
     python benchmarks/contraction_tuning.py [--systems car,turtlebot] [--seeds 2] [--workers 2]
+    python benchmarks/contraction_tuning.py --study geometry  # the quick preset's batch shape
 
 Every method gets the same number of configurations, each trained with the ``quick`` preset
 and the same seeds through one resumable sweep (``benchmarks/runs/tuning/CONFIG/``): rerun the
@@ -21,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 
 from cac.eval.metrics import mean_ci95
 from cac.experiments.sweep import Job, plan, run_sweep
@@ -52,6 +54,20 @@ CONFIGS: dict[str, tuple[str, dict[str, Any]]] = {
 }
 """Configuration name → (sweep method, overrides): three for each method."""
 
+GEOMETRY: dict[str, tuple[str, dict[str, Any]]] = {
+    "ppo-mb4096": ("ppo", {}),
+    "ppo-mb1024": ("ppo", {"ppo.minibatch_size": 1024}),
+    "ppo-mb512": ("ppo", {"ppo.minibatch_size": 512}),
+    "ppo-64x256-mb1024": (
+        "ppo",
+        {"ppo.num_envs": 64, "ppo.rollout_steps": 256, "ppo.minibatch_size": 1024},
+    ),
+}
+"""Issue 12 item 7: the quick preset's PPO batch geometry (16 384 transitions per update in every
+row), chosen on PPO and then checked, before and after, on CAC and the fixed-metric control."""
+
+STUDIES = {"contraction": CONFIGS, "geometry": GEOMETRY}
+
 
 def finished(job: Job) -> dict[str, Any]:
     """A job's sweep record from its run directory: its summary if it has finished."""
@@ -61,12 +77,37 @@ def finished(job: Job) -> dict[str, Any]:
     return {**asdict(job), "status": "done", "summary": json.loads(summary.read_text())}
 
 
+def _selection(done: list[dict[str, Any]]) -> dict[str, float | None]:
+    """How the runs optimised: mean approximate KL and KL-stop rate of their updates, and how
+    often the selected checkpoint was the last one validated (still improving at the end)."""
+    if not done:
+        return {"approx_kl": None, "kl_stopped": None, "best_is_last": None}
+    kls, stops, last = [], [], []
+    for r in done:
+        metrics = pd.read_csv(RunPaths.of(r["out"]).metrics)
+        kls.append(metrics["approx_kl"].mean())
+        stops.append(metrics["kl_stopped"].mean())
+        validated = metrics.dropna(subset=["validation_mauc"])
+        last.append(float(r["summary"]["best_iteration"] == int(validated["iteration"].iloc[-1])))
+    return {
+        "approx_kl": float(np.mean(kls)),
+        "kl_stopped": float(np.mean(stops)),
+        "best_is_last": float(np.mean(last)),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--systems", default="car,turtlebot")
     parser.add_argument("--seeds", type=int, default=2)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--out", default="benchmarks/runs/tuning")
+    parser.add_argument("--study", choices=STUDIES, default="contraction")
+    parser.add_argument(
+        "--also",
+        default="",
+        help="extra configurations NAME=METHOD:KEY=VALUE;KEY=VALUE (e.g. the winner on CAC)",
+    )
+    parser.add_argument("--out", default=None, help="default: benchmarks/runs/tuning[-STUDY]")
     parser.add_argument("--results", default="benchmarks/results")
     parser.add_argument(
         "--report-only",
@@ -75,16 +116,24 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     systems = [s for s in args.systems.split(",") if s]
-    root = Path(args.out)
+    configs = dict(STUDIES[args.study])
+    for extra in (e for e in args.also.split(",") if e):
+        name, _, spec = extra.partition("=")
+        method, _, pairs = spec.partition(":")
+        configs[name] = (method, dict(p.split("=", 1) for p in pairs.split(";") if p))
+    default_out = "benchmarks/runs/tuning" + (
+        "" if args.study == "contraction" else "-" + args.study
+    )
+    root = Path(args.out or default_out)
     jobs = []
-    for name, (method, overrides) in CONFIGS.items():
+    for name, (method, overrides) in configs.items():
         jobs += plan(systems, [method], range(args.seeds), "quick", root / name, overrides)
     if args.report_only:
         results = [finished(job) for job in jobs]
     else:
         results = run_sweep(jobs, root, workers=args.workers)
     rows = []
-    for name, (method, overrides) in CONFIGS.items():
+    for name, (method, overrides) in configs.items():
         for system in systems:
             done = [
                 r
@@ -107,13 +156,15 @@ def main(argv: list[str] | None = None) -> int:
                     "wall_seconds": float(np.mean([r["summary"]["wall_seconds"] for r in done]))
                     if done
                     else None,
+                    **_selection(done),
                 }
             )
     table = [
         "Validation-bank MAUC (mean ± 1.96·s/√n over seeds; lower is better), quick preset.",
         "",
-        "| system | config | method | seeds | validation MAUC | wall (s) |",
-        "|---|---|---|---:|---:|---:|",
+        "| system | config | method | seeds | validation MAUC | wall (s) | mean KL | KL stops "
+        "| best = last |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|",
     ]
 
     def rank(row: dict[str, Any]) -> tuple[str, str, float]:
@@ -124,19 +175,31 @@ def main(argv: list[str] | None = None) -> int:
         ci = f" ± {row['ci95']:.3f}" if row["ci95"] is not None else ""
         score = "–" if row["validation_mauc"] is None else f"{row['validation_mauc']:.3f}{ci}"
         wall = f"{row['wall_seconds']:.0f}" if row["wall_seconds"] is not None else "–"
+        kl = "–" if row["approx_kl"] is None else f"{row['approx_kl']:.4f}"
+        stops = "–" if row["kl_stopped"] is None else f"{row['kl_stopped']:.0%}"
+        last = "–" if row["best_is_last"] is None else f"{row['best_is_last']:.0%}"
         table.append(
             f"| {row['system']} | {row['config']} | {row['method']} | {row['seeds']} | "
-            f"{score} | {wall} |"
+            f"{score} | {wall} | {kl} | {stops} | {last} |"
         )
-    table += ["", "Configurations:", ""]
-    for name, (method, overrides) in CONFIGS.items():
+    table += [
+        "",
+        "mean KL: the approximate KL of the policy updates (metrics.csv, mean over updates and",
+        "seeds; the target is 0.03); KL stops: the fraction of updates that stopped at it; best =",
+        "last: the fraction of seeds whose selected checkpoint is the last validation.",
+        "",
+        "Configurations:",
+        "",
+    ]
+    for name, (method, overrides) in configs.items():
         table.append(f"- `{name}`: {method}, {json.dumps(overrides) if overrides else 'defaults'}")
     given = sys.argv[1:] if argv is None else argv
     command = " ".join(["python benchmarks/contraction_tuning.py", *given])
     write_report(
         Path(args.results),
-        "contraction_tuning",
-        "Issue 12: configurations chosen on the validation bank",
+        "contraction_tuning" if args.study == "contraction" else f"{args.study}_tuning",
+        "Issue 12: configurations chosen on the validation bank"
+        + ("" if args.study == "contraction" else f" ({args.study})"),
         table,
         machine_info(command.strip()),
         rows,

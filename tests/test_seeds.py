@@ -186,3 +186,6 @@ def test_sweep_groups_seeds_of_one_cell_and_keeps_workers_busy(tmp_path):
     assert auto_together(jobs, workers=2) == 10
     assert auto_together(jobs[:10], workers=2) == 5
     assert auto_together(jobs[:10], workers=32) == 1
+    # Seeds of other overrides are other cells: they never share a batch.
+    other = plan(["car"], ["ppo"], range(2), "smoke", tmp_path / "b", {"ppo.lr_actor": 1e-3})
+    assert [len(g) for g in batches(jobs[:2] + other, 10)] == [2, 2]

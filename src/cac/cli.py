@@ -701,8 +701,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--seeds-together",
         type=_positive_int,
         metavar="K",
-        help="seeds of one (system, method) each process trains as one batch (default: as "
-        "many as keep every worker busy, at most 10)",
+        help="seeds of one (system, method) each process trains as one batch (default: for "
+        "minibatches of at most 1024, where it pays, as many as keep every worker busy, at "
+        "most 10; else 1)",
     )
     p.add_argument("--address", help="Ray cluster address (ray backend; default: a local Ray)")
     p.add_argument(

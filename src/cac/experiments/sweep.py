@@ -14,6 +14,7 @@ backend reports a job only when it finishes, so there the bar moves by whole bud
 
 from __future__ import annotations
 
+import json
 import os
 import queue
 import sys
@@ -131,14 +132,20 @@ def check_existing(jobs: Sequence[Job], force: bool = False) -> list[str]:
     return moved
 
 
+def _cell(job: Job) -> tuple[str, ...]:
+    """What the seeds trained together share: everything of the job but its seed."""
+    return job.system, job.method, job.preset, json.dumps(job.overrides, sort_keys=True)
+
+
 def batches(jobs: Sequence[Job], together: int) -> list[list[Job]]:
-    """``jobs`` in groups of at most ``together`` seeds of one (system, method), each trained
-    in one process as one batch (:func:`cac.algos.loop.train_seeds`)."""
+    """``jobs`` in groups of at most ``together`` seeds of one (system, method, preset,
+    overrides), each trained in one process as one batch
+    (:func:`cac.algos.loop.train_seeds`)."""
     if together < 1:
         raise ValueError(f"seeds trained together must be at least 1, got {together}")
-    cells: dict[tuple[str, str], list[Job]] = {}
+    cells: dict[tuple[str, ...], list[Job]] = {}
     for job in jobs:
-        cells.setdefault((job.system, job.method), []).append(job)
+        cells.setdefault(_cell(job), []).append(job)
     return [
         cell[i : i + together] for cell in cells.values() for i in range(0, len(cell), together)
     ]
@@ -147,10 +154,25 @@ def batches(jobs: Sequence[Job], together: int) -> list[list[Job]]:
 def auto_together(jobs: Sequence[Job], workers: int, limit: int = 10) -> int:
     """Seeds per process: the cells' seeds split evenly into enough batches to keep
     ``workers`` busy, at most ``limit`` in one."""
-    cells = len({(j.system, j.method) for j in jobs}) or 1
+    cells = len({_cell(j) for j in jobs}) or 1
     per_cell = max(1, -(-len(jobs) // cells))
     per_cell_batches = -(-workers // cells)
     return max(1, min(limit, -(-per_cell // per_cell_batches)))
+
+
+BATCHING_MINIBATCH = 1024
+"""Seeds are trained together by default only where a PPO minibatch is at most this large:
+there one seed's update is overhead-bound and S seeds in one batched pass share the overhead
+(paper preset, minibatches of 256: ~3× the env-steps/s of one seed for 10 seeds); at the quick
+preset's 4096 one seed is compute-bound and batching is ~20% slower
+(``benchmarks/results/train_speed.md``)."""
+
+
+def _batching_pays(jobs: Sequence[Job]) -> bool:
+    try:
+        return all(job.config().ppo.minibatch_size <= BATCHING_MINIBATCH for job in jobs)
+    except ValueError:  # a bad job fails as it starts, with this error in its record
+        return False
 
 
 def run_job(job: Job, on_progress: Callable[[int], None] | None = None) -> dict[str, Any]:
@@ -168,7 +190,6 @@ def run_jobs(
     ``on_progress[i]`` is told 0 when training starts, then job i's env-steps after every
     update.
     """
-    import json
 
     import torch
 
@@ -436,7 +457,8 @@ def run_sweep(
     """Run ``jobs`` on ``backend``; writes ``OUT/sweep.json`` after every finished job.
 
     Each worker trains up to ``together`` seeds of one (system, method) in one process, as
-    one batch (default: :func:`auto_together`, as many as keep every worker busy, at most 10).
+    one batch (default: where that pays, :data:`BATCHING_MINIBATCH`, :func:`auto_together`,
+    as many as keep every worker busy, at most 10; elsewhere one).
 
     Existing runs are checked against the jobs first (:func:`check_existing`; ``force``
     moves stale ones aside). With ``progress``, a :class:`SweepProgress` bar and status lines
@@ -449,7 +471,9 @@ def run_sweep(
     check_existing(jobs, force)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    groups = batches(jobs, together if together is not None else auto_together(jobs, workers))
+    if together is None:
+        together = auto_together(jobs, workers) if _batching_pays(jobs) else 1
+    groups = batches(jobs, together)
     board = SweepProgress(jobs, f"sweep ({backend})", enabled=progress)
     if backend == "local":
         stream = _local(groups, workers, board.advance)

@@ -95,6 +95,71 @@ def measure(
     return rows
 
 
+def minibatch_pass(system: str, sizes: list[int], batch: int, compiled: bool) -> list[dict]:
+    """ms of one PPO minibatch's loss, forward and backward (the stacked actor and critic of
+    the paper's sizes, S seeds), eager and, with ``compiled``, under ``torch.compile``."""
+    from cac.models.policy import Critic, GaussianPolicy, PolicyConfig
+    from cac.rl.ppo import ppo_losses
+    from cac.rl.stack import LearnerStack
+    from cac.systems import make_system
+
+    robot = make_system(system)
+    rows = []
+    for S in sizes:
+        torch.manual_seed(0)
+        pairs = [(GaussianPolicy(PolicyConfig(system), robot), Critic(robot)) for _ in range(S)]
+        stack = LearnerStack(pairs, (3e-4, 1e-3))
+        width = pairs[0][0].encoder.features
+        f, a = torch.randn(S, batch, width), torch.randn(S, batch, robot.m)
+        old, adv, ret = (torch.randn(S, batch) for _ in range(3))
+
+        def objective(
+            f: torch.Tensor,
+            a: torch.Tensor,
+            old: torch.Tensor,
+            adv: torch.Tensor,
+            ret: torch.Tensor,
+            stack: LearnerStack = stack,
+        ) -> torch.Tensor:
+            losses = ppo_losses(
+                stack.mean(f), stack.log_std(), stack.value(f), a, old, adv, ret, 0.2
+            )
+            return (losses.policy - 0.01 * losses.entropy + losses.value).sum()
+
+        variants = {"eager": objective}
+        if compiled:
+            variants["compiled"] = torch.compile(objective)
+        first = {}
+        for name, fn in variants.items():
+            start = time.perf_counter()
+            stack.gradients(fn(f, a, old, adv, ret))  # warm-up (and compilation)
+            first[name] = time.perf_counter() - start
+        # Round-robin, so that the machine's drift touches both variants alike.
+        times: dict[str, list[float]] = {name: [] for name in variants}
+        for _ in range(7):
+            for name, fn in variants.items():
+                start = time.perf_counter()
+                for _ in range(20):
+                    stack.gradients(fn(f, a, old, adv, ret))
+                times[name].append((time.perf_counter() - start) / 20 * 1e3)
+        for name in variants:
+            rows.append(
+                {
+                    "seeds": S,
+                    "batch": batch,
+                    "variant": name,
+                    "ms": statistics.median(times[name]),
+                    "first_call_s": first[name],
+                }
+            )
+            print(
+                f"minibatch pass S={S:2d} B={batch} {name:8s}: {rows[-1]['ms']:.2f} ms "
+                f"(first call {first[name]:.1f} s)",
+                flush=True,
+            )
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--system", default="car")
@@ -105,11 +170,21 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=5, help="round-robin repetitions")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", type=Path, default=None, help="append the rows to this JSON")
+    parser.add_argument(
+        "--minibatch-pass",
+        action="store_true",
+        help="instead: time one minibatch's loss + backward pass at the paper's minibatch "
+        "(256), eager and compiled",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    rows = []
+    rows: list[dict] = []
+    if args.minibatch_pass:
+        sizes = [int(x) for x in args.seeds.split(",")]
+        rows = minibatch_pass(args.system, sizes, 256, compiled=True)
+        args.presets = ""
     sizes = [int(x) for x in args.seeds.split(",")]
-    for preset in args.presets.split(","):
+    for preset in (p for p in args.presets.split(",") if p):
         updates = args.updates or {"quick": 2, "paper": 15, "smoke": 20}[preset]
         for algo in args.algos.split(","):
             for row in measure(args.system, preset, algo, sizes, updates, args.rounds):

@@ -6,7 +6,7 @@ two runs: test MAUC, and the largest difference in every column of ``metrics.csv
 the same numbers.
 
     python benchmarks/seed_batch_parity.py --algos ppo,cac --preset paper \\
-        --set total_steps=300000 --seeds 4 --seed 1
+        --set total_steps=400000 --set cac.dynamics.steps=300 --seeds 3 --seed 1
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import pandas as pd
 
 from cac.algos.loop import train_seeds
 from cac.algos.presets import preset_config
+from cac.cli import _parse_overrides as parse_overrides
 from cac.runtime import machine_info, write_report
 
 
@@ -37,10 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--results", default="benchmarks/results")
     args = parser.parse_args(argv)
-    overrides = {}
-    for item in args.set:
-        key, _, value = item.partition("=")
-        overrides[key] = int(float(value)) if key == "total_steps" else value
+    overrides = parse_overrides(args.set)
     rows, table = (
         [],
         [

@@ -204,6 +204,8 @@ class Trainer:
             self._lock.release()
             raise
         self._tensorboard = self._open_tensorboard()
+        self.seeds_together = 1
+        """How many seeds this one trained with (its wall-clock figures are the group's)."""
 
     def _start(self, cls: type[RolloutAlgorithm], resume: bool, seeds: dict[str, int]) -> None:
         if resume and self.run.checkpoint.is_file():
@@ -366,6 +368,7 @@ class Trainer:
             updates=self.state.iteration,
             wall_seconds=self.state.wall_seconds,
             env_steps_per_s=self.state.env_steps / max(self.state.wall_seconds, 1e-9),
+            seeds_together=self.seeds_together,
             best_iteration=self.state.best_iteration,
             validation_mauc=self.state.best_mauc,
             **self.algorithm.summary(),
@@ -446,6 +449,7 @@ def train_together(
     for t in trainers:
         if not t._lock.held:
             raise RuntimeError(f"this trainer has released {t.out}; build a new one to resume")
+        t.seeds_together = len(trainers)
     try:
         first = trainers[0].config
         seeds = ", ".join(str(t.config.seed) for t in trainers)

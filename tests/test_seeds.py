@@ -176,6 +176,8 @@ def test_cli_trains_seeds_into_one_directory_each(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([*argv, "--seeds", "4-2", "--out", str(tmp_path / "x")])
     assert "empty range" in capsys.readouterr().err
+    assert main([*argv, "--seeds", "1", "--seed", "1", "--out", str(tmp_path / "y")]) == 2
+    assert "give --seed or --seeds, not both" in capsys.readouterr().err
 
 
 def test_sweep_groups_seeds_of_one_cell_and_keeps_workers_busy(tmp_path):

@@ -197,9 +197,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     from cac.algos.presets import preset_config
 
     if args.seeds is not None:
+        if args.seed is not None:
+            raise ValueError("give --seed or --seeds, not both")
         return _train_seeds(args)
     config = preset_config(
-        args.algo, args.system, args.preset, args.seed, **_parse_overrides(args.set)
+        args.algo, args.system, args.preset, args.seed or 0, **_parse_overrides(args.set)
     )
     summary = train(
         config,
@@ -274,7 +276,7 @@ def cmd_config(args: argparse.Namespace) -> int:
     from cac.algos.presets import preset_config
 
     config = preset_config(
-        args.algo, args.system, args.preset, args.seed, **_parse_overrides(args.set)
+        args.algo, args.system, args.preset, args.seed or 0, **_parse_overrides(args.set)
     )
     fields = describe_config(config)
     if args.json:
@@ -547,7 +549,9 @@ def _add_config_options(
         p.add_argument("--system", default="car", help=system_help)
     p.add_argument("--algo", choices=algorithm_names(), default="cac", help="algorithm")
     p.add_argument("--preset", choices=PRESETS, default="quick", help="budget and batch shape")
-    p.add_argument("--seed", type=_seed, default=0, help="random seed, a non-negative integer")
+    p.add_argument(
+        "--seed", type=_seed, default=None, help="random seed, a non-negative integer (default: 0)"
+    )
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help=set_help)
 
 

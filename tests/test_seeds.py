@@ -166,6 +166,17 @@ def test_seeds_of_different_configs_are_refused(tmp_path):
         train_seeds(configs, [tmp_path / "a", tmp_path / "a"], progress=False)
 
 
+def _tensors(value):
+    if isinstance(value, torch.Tensor):
+        yield value
+    elif isinstance(value, dict):
+        for v in value.values():
+            yield from _tensors(v)
+    elif isinstance(value, list | tuple):
+        for v in value:
+            yield from _tensors(v)
+
+
 def test_cli_trains_seeds_into_one_directory_each(tmp_path, capsys):
     assert _seed_list("0-2,5,1") == [0, 1, 2, 5]
     argv = ["train", "--system", "car", "--algo", "ppo", "--preset", "smoke", "--json"]
@@ -173,6 +184,14 @@ def test_cli_trains_seeds_into_one_directory_each(tmp_path, capsys):
     summaries = json.loads(capsys.readouterr().out)
     assert [s["seed"] for s in summaries] == [3, 1]
     assert (tmp_path / "seed3" / "summary.json").is_file()
+    assert summaries[0]["seeds_together"] == 2
+    # Each seed's files hold its own tensors, not the storage the seeds shared in training.
+    for name in ("policy.pt", "checkpoint.pt"):
+        payload = torch.load(tmp_path / "seed1" / name, weights_only=True)
+        tensors = [t for t in _tensors(payload) if t.numel()]
+        assert tensors and all(
+            t.untyped_storage().nbytes() == t.numel() * t.element_size() for t in tensors
+        )
     with pytest.raises(SystemExit):
         main([*argv, "--seeds", "4-2", "--out", str(tmp_path / "x")])
     assert "empty range" in capsys.readouterr().err

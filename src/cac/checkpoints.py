@@ -42,8 +42,16 @@ def save_network(
     """Save a network with its config dataclass (tuples stored as lists) and ``extra`` data."""
     raw = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(config).items()}
     save_payload(
-        path, kind, {"config": raw, "state_dict": module.state_dict(), "extra": extra or {}}
+        path,
+        kind,
+        # Cloned: a parameter may be a view of a larger tensor (a seed's row of a
+        # LearnerStack), whose whole storage torch.save would otherwise write.
+        {"config": raw, "state_dict": _own_storage(module.state_dict()), "extra": extra or {}},
     )
+
+
+def _own_storage(state: dict[str, Any]) -> dict[str, Any]:
+    return {k: v.detach().clone() if isinstance(v, torch.Tensor) else v for k, v in state.items()}
 
 
 def load_network(

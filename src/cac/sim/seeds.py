@@ -73,6 +73,7 @@ class SeedEnvs(TrackingEnv):
         N = self.members[0].num_envs
         for s, env in enumerate(self.members):
             rows = slice(s * N, (s + 1) * N)
-            x, k, ref, length = (f[rows] for f in self.state)
+            # Copies, so that a member's saved state holds its own rows only.
+            x, k, ref, length = (f[rows].clone() for f in self.state)
             env.state = SimState(x, k, ref - self._offsets[s], length)
-            env._obs = Observation(*(f[rows] for f in self._obs))
+            env._obs = Observation(*(f[rows].clone() for f in self._obs))

@@ -1,0 +1,169 @@
+"""Issue 12's headline table: CAC against PPO, the fixed-metric control and CAC without the CMG
+entropy, 10 seeds per system, `quick` preset, on the test bank.
+
+    python benchmarks/contraction.py --systems car,pvtol,neurallander,quadrotor,turtlebot \\
+        --seeds 10 --workers 2 [--report-only]
+
+One resumable sweep (``benchmarks/runs/contraction/``; rerun the same command to continue). For
+every finished run: test MAUC (``summary.json``); for the methods with a metric (CAC and its
+no-entropy ablation), the certificate of ``cac certify`` on 1 024 states the policy visited on
+the test bank, under the learned and the true model (cached under ``OUT/certificates/``); CMG
+steps and wall time. Per (system, method): the mean test MAUC with its 95% CI over seeds, the
+interquartile mean, the median over seeds of the fraction of visited states where C_M ≺ 0 and
+where the closed loop contracts at rate λ. Writes ``benchmarks/results/contraction.{md,json}``;
+``cac report benchmarks/runs/contraction --out benchmarks/results/report`` writes Table 1 from
+the same runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cac.eval.metrics import mean_ci95
+from cac.experiments.report import interquartile_mean
+from cac.experiments.sweep import Job, plan, run_sweep
+from cac.io import write_json
+from cac.rundir import RunPaths
+from cac.runtime import machine_info, write_report
+
+METHODS = ("cac", "ppo", "cac-fixed-metric", "cac-no-entropy")
+STATES = 1024
+
+
+def certificate(job: Job, root: Path) -> dict[str, Any] | None:
+    """The test-bank certificate of a finished run with a metric (cached), else None."""
+    run = RunPaths.of(job.out)
+    if not (run.metric.is_file() and run.policy.is_file() and run.dynamics.is_dir()):
+        return None
+    cache = root / "certificates" / job.system / job.method / f"seed{job.seed}.json"
+    if cache.is_file():
+        return json.loads(cache.read_text())
+    from cac.algos.fit_dynamics import load_dynamics
+    from cac.certificates.metric import load_metric
+    from cac.experiments.certify import certify
+    from cac.models.policy import load_policy
+    from cac.systems import make_system
+
+    config = job.config()
+    learned = load_dynamics(run.dynamics)
+    report = certify(
+        learned,
+        make_system(job.system),
+        load_metric(run.metric),
+        load_policy(run.policy),
+        config.cac.ccm.lam,
+        STATES,
+        seed=job.seed,
+    )
+    write_json(cache, report)
+    return report
+
+
+def summarise(results: list[dict[str, Any]], root: Path) -> list[dict[str, Any]]:
+    cells: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in results:
+        if r["status"] != "failed":
+            cells.setdefault((r["system"], r["method"]), []).append(r)
+    rows = []
+    for (system, method), done in sorted(cells.items()):
+        mauc = np.array([r["summary"]["mauc_mean"] for r in done])
+        mean, half = mean_ci95(mauc.tolist())
+        found = [
+            certificate(Job(**{k: r[k] for k in Job.__dataclass_fields__}), root) for r in done
+        ]
+        certs = [c for c in found if c is not None]
+
+        def median(model: str, key: str, certs: list[dict[str, Any]] = certs) -> float | None:
+            values = [c["trajectory"][model][key] for c in certs]
+            return float(np.median(values)) if values else None
+
+        rows.append(
+            {
+                "system": system,
+                "method": method,
+                "seeds": int(mauc.size),
+                "test_mauc": float(mean),
+                "ci95": None if half is None else float(half),
+                "iqm": interquartile_mean(mauc),
+                "C_M_fraction_learned": median("learned", "C_M_negative_fraction"),
+                "C_M_fraction_true": median("true", "C_M_negative_fraction"),
+                "closed_loop_fraction_true": median("true", "closed_loop_contracting_fraction"),
+                "cmg_steps": float(np.mean([r["summary"].get("cmg_steps", 0) for r in done])),
+                "wall_seconds": float(np.mean([r["summary"]["wall_seconds"] for r in done])),
+            }
+        )
+    return rows
+
+
+def table(rows: list[dict[str, Any]]) -> list[str]:
+    def pct(value: float | None) -> str:
+        return "–" if value is None else f"{value:.0%}"
+
+    lines = [
+        "Test-bank MAUC (100 references × 10 initial errors; mean ± 95% CI over seeds, "
+        "interquartile mean), `quick` preset. C_M ≺ 0 and closed-loop contraction: median over "
+        f"seeds of the fraction of {STATES} visited test-bank states.",
+        "",
+        "| system | method | seeds | test MAUC | IQM | C_M ≺ 0 (learned) | C_M ≺ 0 (true) "
+        "| closed loop contracts (true) | CMG steps | wall (s) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        ci = "" if r["ci95"] is None else f" ± {r['ci95']:.3f}"
+        lines.append(
+            f"| {r['system']} | {r['method']} | {r['seeds']} | {r['test_mauc']:.3f}{ci} | "
+            f"{r['iqm']:.3f} | {pct(r['C_M_fraction_learned'])} | {pct(r['C_M_fraction_true'])} "
+            f"| {pct(r['closed_loop_fraction_true'])} | {r['cmg_steps']:.0f} | "
+            f"{r['wall_seconds']:.0f} |"
+        )
+    return lines
+
+
+def finished(job: Job) -> dict[str, Any]:
+    summary = RunPaths.of(job.out).summary
+    if not summary.is_file():
+        return {**job.__dict__, "status": "failed"}
+    return {**job.__dict__, "status": "done", "summary": json.loads(summary.read_text())}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--systems", default="car,pvtol,neurallander,quadrotor,turtlebot")
+    parser.add_argument("--methods", default=",".join(METHODS))
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", default="benchmarks/runs/contraction")
+    parser.add_argument("--results", default="benchmarks/results")
+    parser.add_argument("--report-only", action="store_true", help="tabulate finished runs only")
+    args = parser.parse_args(argv)
+    root = Path(args.out)
+    jobs = plan(args.systems.split(","), args.methods.split(","), range(args.seeds), "quick", root)
+    results = (
+        [finished(j) for j in jobs]
+        if args.report_only
+        else run_sweep(jobs, root, workers=args.workers)
+    )
+    rows = summarise(results, root)
+    lines = table(rows)
+    given = sys.argv[1:] if argv is None else argv
+    command = " ".join(["python benchmarks/contraction.py", *given])
+    write_report(
+        Path(args.results),
+        "contraction",
+        "Issue 12: CAC, PPO, fixed metric and no entropy over 10 seeds",
+        lines,
+        machine_info(command),
+        rows,
+    )
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

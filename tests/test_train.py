@@ -287,3 +287,36 @@ def test_cmg_schedule_warm_up_target_and_shuffled_phases(tmp_path):
     cac._cmg_phase(rollout, 4)
     assert cac.cmg_steps == 4 and cac.cmg_samples == 256
     trainer.close()
+
+
+def test_a_certified_checkpoint_is_kept_over_any_uncertified_one(tmp_path, monkeypatch):
+    from cac.algos.ppo import PPOAlgorithm
+
+    calls = []
+
+    def figures(self, evaluation, bank):
+        calls.append(evaluation.mauc_mean)
+        return {"validation_fake_certificate": float(len(calls) == 2)}
+
+    monkeypatch.setattr(PPOAlgorithm, "validation_figures", figures)
+    monkeypatch.setattr(
+        PPOAlgorithm, "certified", lambda self, f: f["validation_fake_certificate"] == 1.0
+    )
+    config = preset_config("ppo", "car", "smoke", eval_every=1)
+    summary = Trainer(config, tmp_path / "run", progress=False, log=lambda m: None).train()
+    metrics = pd.read_csv(tmp_path / "run" / "metrics.csv")
+    assert len(calls) > 2 and min(calls) < calls[1]  # the certified one is not the best MAUC
+    assert summary["best_iteration"] == 2 and summary["best_certified"] is True
+    assert summary["validation_mauc"] == pytest.approx(calls[1])
+    assert metrics["validation_fake_certificate"].tolist()[:3] == [0.0, 1.0, 0.0]
+
+
+def test_cac_logs_and_requires_the_certificate_of_its_checkpoints(tmp_path):
+    config = preset_config("cac", "car", "smoke", **{"cac.checkpoint_certificate": 1.0})
+    summary = Trainer(config, tmp_path / "run", progress=False, log=lambda m: None).train()
+    metrics = pd.read_csv(tmp_path / "run" / "metrics.csv").dropna(subset=["validation_mauc"])
+    fractions = metrics["validation_C_M_fraction"]
+    assert fractions.between(0, 1).all()
+    assert summary["best_certified"] == bool((fractions >= 1.0).any())
+    with pytest.raises(ValueError, match=r"cac\.checkpoint_certificate"):
+        preset_config("cac", "car", "smoke", **{"cac.checkpoint_certificate": 1.5})

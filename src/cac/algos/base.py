@@ -25,7 +25,9 @@ import torch
 
 from cac.algos.config import TrainConfig
 from cac.algos.fit_dynamics import FitResult
+from cac.eval.banks import EvalBank
 from cac.eval.controllers import Controller
+from cac.eval.harness import Evaluation
 from cac.models.dynamics import LearnedSystem
 from cac.models.policy import FeedbackPolicy, PolicyController
 from cac.rl.stack import LearnerStack
@@ -132,6 +134,18 @@ class RolloutAlgorithm(Algorithm):
     def prepare(self, rollout: Rollout, iteration: int) -> tuple[Rollout, dict[str, float]]:
         """Work on a fresh rollout before the update (CAC: the CMG phase and its relabelling)."""
         return rollout, {}
+
+    def validation_figures(self, evaluation: Evaluation, bank: EvalBank) -> dict[str, float]:
+        """What a validation logs in ``metrics.csv`` besides its MAUC (CAC, when a certificate
+        is required of the selected checkpoint: the fraction of visited states where it
+        holds)."""
+        return {}
+
+    def certified(self, figures: dict[str, float]) -> bool:
+        """Whether a validated checkpoint meets the algorithm's certificate requirement (none
+        by default). The loop keeps a certified checkpoint over any uncertified one, and the
+        lower validation MAUC among equals."""
+        return True
 
     def divergence_hint(self) -> str:
         """What to lower when the policy's outputs stop being finite."""

@@ -18,6 +18,9 @@ from cac.algos.ppo import PPOAlgorithm
 from cac.certificates.ccm import ClosedLoop, closed_loop
 from cac.certificates.losses import ccm_loss
 from cac.certificates.metric import MetricGenerator, metric_inverse, save_metric
+from cac.certificates.statistics import condition_stats
+from cac.eval.banks import EvalBank
+from cac.eval.harness import Evaluation, visited_states
 from cac.rl.ppo import flatten
 from cac.rl.storage import Rollout
 from cac.rundir import RunPaths
@@ -28,6 +31,9 @@ from cac.sim.rewards import (
     normalise_trace,
 )
 from cac.systems.base import ControlAffineSystem
+
+CERTIFIED_STATES = 512
+"""Visited validation states a checkpoint's certificate is checked on."""
 
 
 class CACAlgorithm(PPOAlgorithm):
@@ -136,6 +142,19 @@ class CACAlgorithm(PPOAlgorithm):
             if target is not None and conditions <= target:
                 break
         return parts
+
+    def validation_figures(self, evaluation: Evaluation, bank: EvalBank) -> dict[str, float]:
+        c = self.config.cac
+        if c.checkpoint_certificate <= 0:
+            return {}
+        generator = torch.Generator().manual_seed(self.config.seed)
+        states = visited_states(bank, evaluation.rollout, CERTIFIED_STATES, generator)
+        stats = condition_stats(self.model(), self.cmg, states, self.policy.mean, c.ccm.lam)
+        return {"validation_C_M_fraction": stats["C_M_negative_fraction"]}
+
+    def certified(self, figures: dict[str, float]) -> bool:
+        required = self.config.cac.checkpoint_certificate
+        return required <= 0 or figures["validation_C_M_fraction"] >= required
 
     def summary(self) -> dict[str, Any]:
         return {

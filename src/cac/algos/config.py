@@ -67,7 +67,17 @@ class CACConfig:
     """The metric of the reward: ``mean`` (the CMG's mean, so the CMG entropy never reaches the
     policy) or ``phase`` (one metric field M ~ M_χ drawn after every CMG phase, Eq. 10)."""
 
+    checkpoint_certificate: float = 0.0
+    """Certificate-aware checkpoint choice (issue 12): a validated checkpoint counts as
+    certified when C_M ≺ 0 (under the learned model, at λ) holds on at least this fraction of
+    512 states its policy visited on the validation bank, and a certified checkpoint is kept
+    over any uncertified one (then the lower validation MAUC). 0: MAUC alone, the paper's rule."""
+
     def __post_init__(self) -> None:
+        if not 0 <= self.checkpoint_certificate <= 1:
+            raise ValueError(
+                f"cac.checkpoint_certificate must lie in [0, 1], got {self.checkpoint_certificate}"
+            )
         if not self.cmg_lr > 0:
             raise ValueError(f"cac.cmg_lr must be positive, got {self.cmg_lr}")
         for name in ("cmg_batch", "ppo_updates_per_cmg", "cmg_steps"):

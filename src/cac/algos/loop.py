@@ -161,6 +161,8 @@ class RunState:
     best_mauc: float = float("inf")
     best_iteration: int = -1
     rows: list[dict[str, float]] = field(default_factory=list)
+    best_certified: bool = False
+    """Whether the best checkpoint met the algorithm's certificate requirement."""
 
 
 class Trainer:
@@ -242,11 +244,13 @@ class Trainer:
             f"({steps} simulated steps, counted in the budget)"
         )
 
-    def _validate(self) -> float:
+    def _validate(self) -> tuple[float, dict[str, float]]:
+        """Validation-bank MAUC of the policy and the algorithm's figures of that validation."""
         policy = self.algorithm.policy
         result = evaluate(self.system, PolicyController(policy), self.validation)
+        figures = self.algorithm.validation_figures(result, self.validation)
         policy.train()
-        return result.mauc_mean
+        return result.mauc_mean, figures
 
     def train(self, max_updates: int | None = None) -> dict[str, Any]:
         """Train to the budget (or ``max_updates`` more updates, to simulate an interruption)."""
@@ -275,10 +279,14 @@ class Trainer:
         s.wall_seconds += seconds
         row["wall_seconds"] = s.wall_seconds
         if s.iteration % c.eval_every == 0 or self.finished:
-            row["validation_mauc"] = self._validate()
-            if row["validation_mauc"] < s.best_mauc:
-                s.best_mauc, s.best_iteration = row["validation_mauc"], s.iteration
-                extra = {"iteration": s.iteration, "validation_mauc": s.best_mauc}
+            mauc, figures = self._validate()
+            row["validation_mauc"] = mauc
+            row.update(figures)
+            certified = self.algorithm.certified(figures)
+            if (certified, -mauc) > (s.best_certified, -s.best_mauc):
+                s.best_mauc, s.best_iteration = mauc, s.iteration
+                s.best_certified = certified
+                extra = {"iteration": s.iteration, "validation_mauc": mauc, **figures}
                 self.algorithm.save_best(self.run, extra)
         s.rows.append(row)
         self._write_metrics()
@@ -330,6 +338,7 @@ class Trainer:
                 "best_mauc": s.best_mauc,
                 "best_iteration": s.best_iteration,
                 "rows": s.rows,
+                "best_certified": s.best_certified,
             },
             "env": self.env.state_dict(),
             "generators": {k: g.get_state() for k, g in self.generators.items()},
@@ -349,6 +358,8 @@ class Trainer:
             run["best_mauc"],
             run["best_iteration"],
             list(run["rows"]),
+            # Checkpoints written before certificate-aware selection chose on MAUC alone.
+            bool(run.get("best_certified", True)),
         )
         try:
             self.algorithm.load_state_dict(payload)
@@ -371,6 +382,7 @@ class Trainer:
             seeds_together=self.seeds_together,
             best_iteration=self.state.best_iteration,
             validation_mauc=self.state.best_mauc,
+            best_certified=self.state.best_certified,
             **self.algorithm.summary(),
         )
         write_json(self.run.summary, summary)

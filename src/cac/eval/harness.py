@@ -41,6 +41,21 @@ class Rollout:
     """(E,) its reference's length L."""
 
 
+def visited_states(
+    bank: EvalBank, r: Rollout, count: int, generator: torch.Generator
+) -> Observation:
+    """Up to ``count`` of the observations (x, x*, u*, t) at which the controller acted in
+    rollout ``r`` of ``bank``, drawn without replacement: (count, ·) fields."""
+    k = torch.arange(r.u.shape[1])
+    acted = k[None, :] < r.steps[:, None]
+    episode, step = acted.nonzero(as_tuple=True)
+    pick = torch.randperm(episode.shape[0], generator=generator)[:count]
+    episode, step = episode[pick], step[pick]
+    x_ref, u_ref = bank.references.at(bank.ref_index[episode], step)
+    t = (step.float() / bank.references.max_steps)[:, None]
+    return Observation(r.x[episode, step], x_ref, u_ref, t)
+
+
 def bank_env(system: ControlAffineSystem, bank: EvalBank) -> tuple[TrackingEnv, Observation]:
     """An environment placed at the start of every episode of ``bank``, and its observation."""
     if bank.system != system.name:

@@ -15,7 +15,7 @@ from cac.certificates.metric import MetricGenerator
 from cac.certificates.statistics import condition_stats, conditions, uniform_states
 from cac.eval.banks import make_bank
 from cac.eval.controllers import OpenLoop
-from cac.eval.harness import rollout
+from cac.eval.harness import rollout, visited_states
 from cac.models.policy import GaussianPolicy, PolicyController
 from cac.sim.tracking import Observation
 from cac.systems.base import ControlAffineSystem
@@ -27,16 +27,9 @@ def trajectory_states(
     """States where the controller acted on the test bank (δu = 0 without a policy)."""
     bank = make_bank(system, "test")
     controller = OpenLoop(system.m) if policy is None else PolicyController(policy)
-    r = rollout(system, controller, bank)
-    k = torch.arange(r.u.shape[1])
-    acted = k[None, :] < r.steps[:, None]
-    episode, step = acted.nonzero(as_tuple=True)
-    generator = torch.Generator().manual_seed(seed)
-    pick = torch.randperm(episode.shape[0], generator=generator)[:count]
-    episode, step = episode[pick], step[pick]
-    x_ref, u_ref = bank.references.at(bank.ref_index[episode], step)
-    t = (step.float() / bank.references.max_steps)[:, None]
-    return Observation(r.x[episode, step], x_ref, u_ref, t)
+    return visited_states(
+        bank, rollout(system, controller, bank), count, torch.Generator().manual_seed(seed)
+    )
 
 
 def certify(

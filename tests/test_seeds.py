@@ -127,9 +127,9 @@ def test_a_seed_in_a_group_trains_as_it_does_alone(tmp_path, algo):
     outs = [tmp_path / "group" / f"seed{s}" for s in (0, 1)]
     group = train_seeds(configs, outs, progress=False, log=lambda m: None)
     alone = train_seeds(configs[1:], [tmp_path / "alone"], progress=False, log=lambda m: None)
-    # Only the reduction order of the batched matrix products can differ.
-    pd.testing.assert_frame_equal(_metrics(outs[1]), _metrics(tmp_path / "alone"), atol=1e-4)
-    assert group[1]["mauc_mean"] == pytest.approx(alone[0]["mauc_mean"], rel=1e-4)
+    # The same numbers, to the bit.
+    pd.testing.assert_frame_equal(_metrics(outs[1]), _metrics(tmp_path / "alone"), check_exact=True)
+    assert group[1]["mauc_mean"] == alone[0]["mauc_mean"]
     assert group[0]["mauc_mean"] != group[1]["mauc_mean"]
     # The same command twice gives the same numbers.
     again = train_seeds(configs, [tmp_path / "again" / f"seed{s}" for s in (0, 1)], progress=False)
@@ -151,7 +151,7 @@ def test_a_group_killed_between_two_seeds_checkpoints_levels_and_resumes(tmp_pat
     train_together([trainer(0)], max_updates=3, progress=False)  # seed 0 runs ahead
     summaries = train_seeds(configs, part, resume=True, progress=False, log=lambda m: None)
     for a, b in zip(whole, part, strict=True):
-        pd.testing.assert_frame_equal(_metrics(a), _metrics(b), atol=1e-4)
+        pd.testing.assert_frame_equal(_metrics(a), _metrics(b), check_exact=True)
     assert all(s["updates"] == summaries[0]["updates"] for s in summaries)
 
 
@@ -202,6 +202,9 @@ def test_cli_trains_seeds_into_one_directory_each(tmp_path, capsys):
 def test_sweep_groups_seeds_of_one_cell_and_keeps_workers_busy(tmp_path):
     jobs = plan(["car", "turtlebot"], ["ppo", "cac"], range(10), "smoke", tmp_path)
     groups = batches(jobs, 4)
+    assert [len(g) for g in batches(jobs, None, workers=2)] == [10] * 4
+    quick = plan(["car"], ["ppo", "lqr"], range(3), "quick", tmp_path / "q")
+    assert [len(g) for g in batches(quick, None, workers=1)] == [1] * 6  # 4096 > 1024; fitted
     assert [len(g) for g in groups] == [4, 4, 2] * 4
     assert all(len({(j.system, j.method) for j in g}) == 1 for g in groups)
     assert auto_together(jobs, workers=2) == 10
@@ -210,3 +213,30 @@ def test_sweep_groups_seeds_of_one_cell_and_keeps_workers_busy(tmp_path):
     # Seeds of other overrides are other cells: they never share a batch.
     other = plan(["car"], ["ppo"], range(2), "smoke", tmp_path / "b", {"ppo.lr_actor": 1e-3})
     assert [len(g) for g in batches(jobs[:2] + other, 10)] == [2, 2]
+    assert [len(g) for g in batches(plan(["car"], ["lqr"], range(3), "smoke", tmp_path), 3)] == [
+        1,
+        1,
+        1,
+    ]
+
+
+def test_a_diverged_seed_fails_alone_and_its_batch_goes_on(tmp_path, monkeypatch):
+    import cac.algos.ppo
+    from cac.experiments.sweep import run_jobs
+
+    real_update = cac.algos.ppo.ppo_update
+
+    def second_diverges(learners, rollouts, generators):
+        stats = real_update(learners, rollouts, generators)
+        if len(learners) == 2:
+            with torch.no_grad():
+                for p in learners[1].policy.parameters():
+                    p.fill_(float("nan"))
+        return stats
+
+    monkeypatch.setattr(cac.algos.ppo, "ppo_update", second_diverges)
+    jobs = plan(["car"], ["ppo"], range(2), "smoke", tmp_path)
+    records = run_jobs(jobs)
+    assert [r["status"] for r in records] == ["resumed", "failed"]  # seed 0 went on alone
+    assert "no longer finite (seed 1)" in records[1]["error"]
+    assert (tmp_path / "runs" / "car" / "ppo" / "seed0" / "summary.json").is_file()

@@ -278,6 +278,7 @@ class Trainer:
         s.iteration += 1
         s.wall_seconds += seconds
         row["wall_seconds"] = s.wall_seconds
+        row["seeds_together"] = self.seeds_together
         if s.iteration % c.eval_every == 0 or self.finished:
             mauc, figures = self._validate()
             row["validation_mauc"] = mauc
@@ -425,15 +426,17 @@ class SeedGroup:
                 self.cls.learner_stack(algorithms),
             )
         except NonFiniteAction:
-            bad = [t for t in trainers if not _finite(t.algorithm.policy)] or trainers
-            which = (
-                ""
-                if len(trainers) == 1
-                else f" (seed {', '.join(str(t.config.seed) for t in bad)})"
-            )
-            raise RuntimeError(
+            bad = [t for t in trainers if not _finite(t.algorithm.policy)]
+            seeds = [t.config.seed for t in (bad or trainers)]
+            which = ""
+            if len(trainers) > 1:
+                named = ", ".join(map(str, seeds))
+                which = f" (seed {named})" if bad else f" (one of seeds {named})"
+            raise SeedsDiverged(
                 f"training diverged: after {trainers[0].state.iteration} updates the policy's "
-                f"actions are no longer finite{which}; {bad[0].algorithm.divergence_hint()}"
+                f"actions are no longer finite{which}; "
+                f"{(bad or trainers)[0].algorithm.divergence_hint()}",
+                seeds if bad else [],
             ) from None
         self.env.scatter()
         absorbed = [
@@ -447,6 +450,15 @@ class SeedGroup:
             t.conclude(row, seconds)
 
 
+class SeedsDiverged(RuntimeError):
+    """Training diverged; ``seeds`` names the seeds whose policy is no longer finite (empty
+    when the culprit is unknown)."""
+
+    def __init__(self, message: str, seeds: list[int]) -> None:
+        super().__init__(message)
+        self.seeds = seeds
+
+
 def _finite(policy: Any) -> bool:
     return all(bool(torch.isfinite(p).all()) for p in policy.parameters())
 
@@ -458,11 +470,11 @@ def train_together(
     steps, to simulate an interruption), then evaluate each on the test bank; releases every
     run directory when it returns. Seeds resumed at different updates (a run killed between
     two seeds' checkpoints) are brought level first, the ones behind stepping on their own."""
-    for t in trainers:
-        if not t._lock.held:
-            raise RuntimeError(f"this trainer has released {t.out}; build a new one to resume")
-        t.seeds_together = len(trainers)
     try:
+        for t in trainers:
+            if not t._lock.held:
+                raise RuntimeError(f"this trainer has released {t.out}; build a new one to resume")
+            t.seeds_together = len(trainers)
         first = trainers[0].config
         seeds = ", ".join(str(t.config.seed) for t in trainers)
         bar = tqdm(

@@ -137,18 +137,25 @@ def _cell(job: Job) -> tuple[str, ...]:
     return job.system, job.method, job.preset, json.dumps(job.overrides, sort_keys=True)
 
 
-def batches(jobs: Sequence[Job], together: int) -> list[list[Job]]:
+def batches(jobs: Sequence[Job], together: int | None, workers: int = 1) -> list[list[Job]]:
     """``jobs`` in groups of at most ``together`` seeds of one (system, method, preset,
-    overrides), each trained in one process as one batch
-    (:func:`cac.algos.loop.train_seeds`)."""
-    if together < 1:
+    overrides), each trained in one process as one batch (:func:`cac.algos.loop.train_seeds`).
+
+    ``together=None`` chooses per cell: :func:`auto_together` seeds where batching pays
+    (:data:`BATCHING_MINIBATCH`), one elsewhere. A fitted method (LQR, SD-LQR) is never
+    batched: its seeds would only run one after another in one worker.
+    """
+    if together is not None and together < 1:
         raise ValueError(f"seeds trained together must be at least 1, got {together}")
     cells: dict[tuple[str, ...], list[Job]] = {}
     for job in jobs:
         cells.setdefault(_cell(job), []).append(job)
-    return [
-        cell[i : i + together] for cell in cells.values() for i in range(0, len(cell), together)
-    ]
+    auto = auto_together(jobs, workers) if together is None else together
+    groups = []
+    for cell in cells.values():
+        size = auto if _batching_pays(cell[0], explicit=together is not None) else 1
+        groups += [cell[i : i + size] for i in range(0, len(cell), size)]
+    return groups
 
 
 def auto_together(jobs: Sequence[Job], workers: int, limit: int = 10) -> int:
@@ -168,11 +175,20 @@ preset's 4096 one seed is compute-bound and batching is ~20% slower
 (``benchmarks/results/train_speed.md``)."""
 
 
-def _batching_pays(jobs: Sequence[Job]) -> bool:
+def _batching_pays(job: Job, explicit: bool = False) -> bool:
+    """Whether ``job``'s seeds gain from training together: a rollout algorithm whose
+    minibatches are at most :data:`BATCHING_MINIBATCH` (any rollout algorithm when the
+    user asked for batching)."""
+    from cac.algos.base import RolloutAlgorithm
+    from cac.algos.registry import algorithm_class
+
     try:
-        return all(job.config().ppo.minibatch_size <= BATCHING_MINIBATCH for job in jobs)
+        config = job.config()
     except ValueError:  # a bad job fails as it starts, with this error in its record
         return False
+    if not issubclass(algorithm_class(config.algo), RolloutAlgorithm):
+        return False
+    return explicit or config.ppo.minibatch_size <= BATCHING_MINIBATCH
 
 
 def run_job(job: Job, on_progress: Callable[[int], None] | None = None) -> dict[str, Any]:
@@ -228,22 +244,43 @@ def run_jobs(
         for i, again, summary in zip(todo, resumed, summaries, strict=True):
             records[i].update(status="resumed" if again else "done", summary=summary)
     except Exception as e:  # a failing batch is reported, the other batches go on
-        if len(todo) > 1:
-            # One seed's failure (a diverged policy) must not cost the others: each goes on
-            # alone from its last checkpoint.
-            return [
-                run_job(job, hooks[i]) if i in todo else records[i] for i, job in enumerate(jobs)
-            ]
+        failed = _failed_seeds(e, [jobs[i] for i in todo])
+        if len(todo) > 1 and len(failed) < len(todo):
+            # One seed's failure must not cost the others: the diverged seeds are recorded,
+            # the rest go on from their last checkpoints (together, when the failed seeds are
+            # known; else each alone, which finds the culprit).
+            for i in todo:
+                if jobs[i].seed in failed:
+                    records[i].update(_failure(e))
+            rest = [i for i in todo if jobs[i].seed not in failed]
+            if failed:
+                retried = run_jobs([jobs[i] for i in rest], [hooks[i] or _ignore for i in rest])
+            else:
+                retried = [run_job(jobs[i], hooks[i]) for i in rest]
+            for i, record in zip(rest, retried, strict=True):
+                records[i] = record
+            return records
         for i in todo:
-            records[i].update(
-                status="failed",
-                error=f"{type(e).__name__}: {e}",
-                traceback=traceback.format_exc(limit=8),
-            )
+            records[i].update(_failure(e))
     seconds = time.perf_counter() - start
     for i in todo:
         records[i]["seconds"] = seconds
     return records
+
+
+def _failure(e: Exception) -> dict[str, Any]:
+    return {
+        "status": "failed",
+        "error": f"{type(e).__name__}: {e}",
+        "traceback": traceback.format_exc(limit=8),
+    }
+
+
+def _failed_seeds(e: Exception, jobs: Sequence[Job]) -> set[int]:
+    """The seeds an error names as failed (a divergence names its seeds); empty if unknown."""
+    from cac.algos.loop import SeedsDiverged
+
+    return set(e.seeds) if isinstance(e, SeedsDiverged) else set()
 
 
 def _ignore(_: int) -> None:
@@ -471,9 +508,7 @@ def run_sweep(
     check_existing(jobs, force)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    if together is None:
-        together = auto_together(jobs, workers) if _batching_pays(jobs) else 1
-    groups = batches(jobs, together)
+    groups = batches(jobs, together, workers)
     board = SweepProgress(jobs, f"sweep ({backend})", enabled=progress)
     if backend == "local":
         stream = _local(groups, workers, board.advance)

@@ -97,7 +97,9 @@ def collect(
     ``stack``, when it holds exactly ``policies``, computes their means in one batched pass.
     """
     S = len(policies)
-    if S != len(generators) or env.num_envs % S:
+    if S != len(generators):
+        raise ValueError(f"{S} policies need {S} generators, got {len(generators)}")
+    if env.num_envs % S:
         raise ValueError(f"{env.num_envs} environments do not split into {S} seeds")
     N, m = env.num_envs // S, buffer.actions.shape[-1]
     if stack is not None and (
@@ -345,9 +347,9 @@ def ppo_update(
     var = returns.var(1)
     explained = 1 - (returns - values).var(1) / var
     stats = []
+    names = ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction")
     for s in range(S):
-        row = {name: float(means[i, s]) for i, name in enumerate(PPOLosses._fields)}
-        row["policy_loss"], row["value_loss"] = row.pop("policy"), row.pop("value")
+        row = {name: float(means[i, s]) for i, name in enumerate(names)}
         row.update(minibatch_steps=float(steps[s]), kl_stopped=float(stopped[s]))
         row["explained_variance"] = float(explained[s]) if var[s] > 0 else float("nan")
         stats.append(row)

@@ -51,6 +51,18 @@ def _set_parameter(module: nn.Module, name: str, value: nn.Parameter) -> None:
     setattr(owner, leaf, value)
 
 
+def _linear(h: Tensor, weight: Tensor, bias: Tensor) -> Tensor:
+    """h Wᵀ + b per seed: h (S, B, in), W (S, out, in), b (S, out) → (S, B, out).
+
+    A layer of one output is a product and a sum, not a batched matrix product: ``baddbmm``
+    takes another kernel for one matrix than for several when the output is a vector, and
+    then a seed alone would not be, to the bit, the same seed in a batch.
+    """
+    if weight.shape[1] == 1:
+        return (h * weight).sum(-1, keepdim=True) + bias.unsqueeze(1)
+    return torch.baddbmm(bias.unsqueeze(1), h, weight.transpose(1, 2))
+
+
 def _adam_groups(lr: float, betas: tuple[float, float], eps: float, count: int) -> list[dict]:
     """``param_groups`` exactly as ``torch.optim.Adam`` writes them (keys of this torch)."""
     probe = torch.optim.Adam([nn.Parameter(torch.zeros(1))], lr=lr, betas=betas, eps=eps)
@@ -148,7 +160,7 @@ class LearnerStack:
             if isinstance(layer, nn.Linear):
                 weight = self._by_name[(part, f"net.{index}.weight")]
                 bias = self._by_name[(part, f"net.{index}.bias")]
-                h = torch.baddbmm(bias.unsqueeze(1), h, weight.transpose(1, 2))
+                h = _linear(h, weight, bias)
             else:
                 h = layer(h)
         return h
@@ -172,18 +184,24 @@ class LearnerStack:
         with torch.no_grad():
             for index, layer in enumerate(policy.net):
                 if isinstance(layer, nn.Linear):
-                    weight = self._by_name[(0, f"net.{index}.weight")]
-                    bias = self._by_name[(0, f"net.{index}.bias")]
-                    layers.append(
-                        (weight.detach().transpose(1, 2).contiguous(), bias.detach().unsqueeze(1))
-                    )
+                    weight = self._by_name[(0, f"net.{index}.weight")].detach()
+                    bias = self._by_name[(0, f"net.{index}.bias")].detach()
+                    if weight.shape[1] == 1:
+                        layers.append((weight, bias))
+                    else:
+                        layers.append((weight.transpose(1, 2).contiguous(), bias.unsqueeze(1)))
                 else:
                     layers.append(layer)
 
         def mean(obs: Observation) -> Tensor:
             h = policy.encoder(*obs)
             for layer in layers:
-                h = torch.baddbmm(layer[1], h, layer[0]) if isinstance(layer, tuple) else layer(h)
+                if not isinstance(layer, tuple):
+                    h = layer(h)
+                elif layer[0].shape[1] == 1:  # (S, 1, in): see _linear
+                    h = _linear(h, *layer)
+                else:
+                    h = torch.baddbmm(layer[1], h, layer[0])
             return policy.encoder.u_scale * h
 
         return mean

@@ -203,8 +203,9 @@ def test_sweep_groups_seeds_of_one_cell_and_keeps_workers_busy(tmp_path):
     jobs = plan(["car", "turtlebot"], ["ppo", "cac"], range(10), "smoke", tmp_path)
     groups = batches(jobs, 4)
     assert [len(g) for g in batches(jobs, None, workers=2)] == [10] * 4
-    quick = plan(["car"], ["ppo", "lqr"], range(3), "quick", tmp_path / "q")
-    assert [len(g) for g in batches(quick, None, workers=1)] == [1] * 6  # 4096 > 1024; fitted
+    large = plan(["car"], ["ppo"], range(3), "smoke", tmp_path / "q", {"ppo.minibatch_size": 4096})
+    fitted = plan(["car"], ["lqr"], range(3), "smoke", tmp_path / "q")
+    assert [len(g) for g in batches(large + fitted, None, workers=1)] == [1] * 6
     assert [len(g) for g in groups] == [4, 4, 2] * 4
     assert all(len({(j.system, j.method) for j in g}) == 1 for g in groups)
     assert auto_together(jobs, workers=2) == 10

@@ -5,9 +5,12 @@ it on the transitions its dynamics model is fitted to.
 
 - ``smoke``: seconds; used by the tests and CI: 3 000 steps of 16 environments × 16 steps per
   update, a tiny dynamics model. Numbers mean nothing.
-- ``quick``: a few minutes per run on a 2-core machine: 256 environments × 64 steps per update
-  (one update sees 16 384 transitions, minibatches of 4096), the paper's other PPO numbers;
-  2M steps (Car, TurtleBot), 3M (PVTOL, NeuralLander, Quadrotor).
+- ``quick``: a few minutes per run on a 2-core machine: 64 environments × 256 steps per update
+  (one update sees 16 384 transitions, minibatches of 1024), the paper's other PPO numbers;
+  2M steps (Car, TurtleBot), 3M (PVTOL, NeuralLander, Quadrotor). The batch shape was chosen
+  on the validation bank (``benchmarks/results/geometry_tuning.md``): the first round's
+  256 × 64 with minibatches of 4096 took ~40 small steps per update and stopped improving
+  late (validation MAUC 1.33 and 2.90 against 1.20 and 2.07, Car and TurtleBot, PPO).
 - ``paper``: the paper's Table 2 with its update batch of 4 environments × 256 steps
   (minibatches of 256) and the budgets of the authors' code (SPEC §11): 15M steps (Car, PVTOL;
   TurtleBot, for which no budget is published), 31M (NeuralLander), 93M (Quadrotor).
@@ -65,6 +68,9 @@ def _overrides(name: str, system: str) -> dict[str, Any]:
     if name == "quick":
         return {
             "total_steps": _QUICK_STEPS.get(system, _QUICK_STEPS[_DEFAULT_BUDGET]),
+            "ppo.num_envs": 64,
+            "ppo.rollout_steps": 256,
+            "ppo.minibatch_size": 1024,
             "eval_every": 5,
             "checkpoint_every": 5,
             "cac.dynamics.steps": 1500,

@@ -25,7 +25,8 @@ from cac.runtime import machine_info, write_report
 
 
 def metrics(path: Path) -> pd.DataFrame:
-    return pd.read_csv(path / "metrics.csv").drop(columns="wall_seconds")
+    """metrics.csv without what says how the seed was trained (wall time, group size)."""
+    return pd.read_csv(path / "metrics.csv").drop(columns=["wall_seconds", "seeds_together"])
 
 
 def main(argv: list[str] | None = None) -> int:

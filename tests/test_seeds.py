@@ -118,7 +118,8 @@ def test_seed_environments_step_each_seed_as_alone():
 
 
 def _metrics(path):
-    return pd.read_csv(path / "metrics.csv").drop(columns="wall_seconds")
+    """metrics.csv without what says how the seed was trained (wall time, group size)."""
+    return pd.read_csv(path / "metrics.csv").drop(columns=["wall_seconds", "seeds_together"])
 
 
 @pytest.mark.parametrize("algo", ["ppo", "cac"])

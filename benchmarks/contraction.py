@@ -27,7 +27,7 @@ import numpy as np
 
 from cac.eval.metrics import mean_ci95
 from cac.experiments.report import interquartile_mean
-from cac.experiments.sweep import Job, plan, run_sweep
+from cac.experiments.sweep import Job, check_existing, finished_record, plan, run_sweep
 from cac.io import write_json
 from cac.rundir import RunPaths
 from cac.runtime import machine_info, write_report
@@ -125,13 +125,6 @@ def table(rows: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
-def finished(job: Job) -> dict[str, Any]:
-    summary = RunPaths.of(job.out).summary
-    if not summary.is_file():
-        return {**job.__dict__, "status": "failed"}
-    return {**job.__dict__, "status": "done", "summary": json.loads(summary.read_text())}
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--systems", default="car,pvtol,neurallander,quadrotor,turtlebot")
@@ -144,11 +137,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     root = Path(args.out)
     jobs = plan(args.systems.split(","), args.methods.split(","), range(args.seeds), "quick", root)
-    results = (
-        [finished(j) for j in jobs]
-        if args.report_only
-        else run_sweep(jobs, root, workers=args.workers)
-    )
+    if args.report_only:
+        check_existing(jobs)  # never tabulate a run of another config than the one asked for
+        results = [finished_record(j) for j in jobs]
+    else:
+        results = run_sweep(jobs, root, workers=args.workers)
     rows = summarise(results, root)
     lines = table(rows)
     given = sys.argv[1:] if argv is None else argv

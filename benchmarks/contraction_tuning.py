@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +24,7 @@ import numpy as np
 import pandas as pd
 
 from cac.eval.metrics import mean_ci95
-from cac.experiments.sweep import Job, plan, run_sweep
+from cac.experiments.sweep import finished_record, plan, run_sweep
 from cac.rundir import RunPaths
 from cac.runtime import machine_info, write_report
 
@@ -67,14 +66,6 @@ GEOMETRY: dict[str, tuple[str, dict[str, Any]]] = {
 row), chosen on PPO and then checked, before and after, on CAC and the fixed-metric control."""
 
 STUDIES = {"contraction": CONFIGS, "geometry": GEOMETRY}
-
-
-def finished(job: Job) -> dict[str, Any]:
-    """A job's sweep record from its run directory: its summary if it has finished."""
-    summary = RunPaths.of(job.out).summary
-    if not summary.is_file():
-        return {**asdict(job), "status": "failed"}
-    return {**asdict(job), "status": "done", "summary": json.loads(summary.read_text())}
 
 
 def _selection(done: list[dict[str, Any]]) -> dict[str, float | None]:
@@ -129,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, (method, overrides) in configs.items():
         jobs += plan(systems, [method], range(args.seeds), "quick", root / name, overrides)
     if args.report_only:
-        results = [finished(job) for job in jobs]
+        results = [finished_record(job) for job in jobs]
     else:
         results = run_sweep(jobs, root, workers=args.workers)
     rows = []

@@ -191,6 +191,16 @@ def _batching_pays(job: Job, explicit: bool = False) -> bool:
     return explicit or config.ppo.minibatch_size <= BATCHING_MINIBATCH
 
 
+def finished_record(job: Job) -> dict[str, Any]:
+    """A job's sweep record read from its run directory alone, training nothing: ``done``
+    with its summary if it has finished, else ``failed`` (for tabulating a sweep that has
+    not run to the end)."""
+    summary = RunPaths.of(job.out).summary
+    if not summary.is_file():
+        return {**asdict(job), "status": "failed"}
+    return {**asdict(job), "status": "done", "summary": json.loads(summary.read_text())}
+
+
 def run_job(job: Job, on_progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Run one job in this process (one torch thread) and report its status; never raises."""
     return run_jobs([job], [on_progress] if on_progress is not None else None)[0]

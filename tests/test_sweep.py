@@ -275,6 +275,39 @@ def test_a_sweep_never_reports_a_run_of_another_config(tmp_path, capsys):
     assert (moved / "summary.json").is_file()
 
 
+def test_a_setting_the_method_never_reads_leaves_its_runs_current(tmp_path, capsys):
+    out = tmp_path / "sweep"
+    assert main(_sweep_argv(out)) == 0
+    capsys.readouterr()
+    # LQR reads lqr and cac.dynamics only: CAC's CMG and PPO's update are not its config.
+    assert main(_sweep_argv(out, "--set", "cac.cmg_steps=7", "--set", "ppo.epochs=3")) == 0
+    assert json.loads(capsys.readouterr().out)["skipped"] == 1
+    assert main(_sweep_argv(out, "--set", "cac.dynamics.lr=0.01")) == 2
+    assert "cac.dynamics.lr" in capsys.readouterr().err
+
+
+def test_used_config_keeps_the_scalars_and_the_named_sections():
+    from cac.algos.config import TrainConfig, to_dict
+    from cac.algos.registry import algorithm_class
+
+    data = to_dict(TrainConfig(algo="lqr"))
+    used = algorithm_class("lqr").used_config(data)
+    assert set(used) == {
+        "system",
+        "algo",
+        "preset",
+        "seed",
+        "total_steps",
+        "eval_every",
+        "checkpoint_every",
+        "threads",
+        "lqr",
+        "cac",
+    }
+    assert set(used["cac"]) == {"dynamics"} and used["lqr"] == data["lqr"]
+    assert algorithm_class("cac").used_config(data)["cac"] == data["cac"]
+
+
 def test_a_bad_set_key_is_refused_before_any_job_starts(tmp_path, capsys):
     out = tmp_path / "sweep"
     assert main(_sweep_argv(out, "--set", "ppo.bogus=1")) == 2

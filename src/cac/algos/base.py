@@ -60,6 +60,11 @@ class Algorithm(ABC):
 
     fits_dynamics: ClassVar[bool] = False
     """Fit the learned model f̂, B̂ first (its simulated steps count toward the budget)."""
+    config_sections: ClassVar[tuple[str, ...] | None] = None
+    """The dotted sections of :class:`~cac.algos.config.TrainConfig` the method reads (e.g.
+    ``("ppo", "cac.dynamics")``), besides the top-level scalars; None for all of them. A run
+    is another run's config only where these differ, so a change to CAC's defaults leaves
+    PPO's runs resumable and current."""
 
     def __init__(
         self, config: TrainConfig, system: ControlAffineSystem, generators: Generators
@@ -78,6 +83,22 @@ class Algorithm(ABC):
         if self.learned is None:
             raise RuntimeError(f"{type(self).__name__} has no learned model attached")
         return self.learned
+
+    @classmethod
+    def used_config(cls, data: dict[str, Any]) -> dict[str, Any]:
+        """The part of a config dict (:func:`~cac.algos.config.to_dict`) the method reads."""
+        if cls.config_sections is None:
+            return data
+        used = {k: v for k, v in data.items() if not isinstance(v, dict)}
+        for section in cls.config_sections:
+            *parents, last = section.split(".")
+            source, target = data, used
+            for key in parents:
+                source = source.get(key, {})
+                target = target.setdefault(key, {})
+            if last in source:
+                target[last] = source[last]
+        return used
 
     @classmethod
     @abstractmethod

@@ -27,6 +27,7 @@ class C3MAlgorithm(RolloutAlgorithm):
     """The C3M controller δu = w₂ tanh(w₁ e) and its metric, on the learned model."""
 
     fits_dynamics = True
+    config_sections = ("ppo", "c3m", "cac.dynamics")
 
     def __init__(
         self, config: TrainConfig, system: ControlAffineSystem, generators: Generators

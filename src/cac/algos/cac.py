@@ -40,6 +40,7 @@ class CACAlgorithm(PPOAlgorithm):
     """PPO whose reward is shaped by a contraction metric that is learned alongside."""
 
     fits_dynamics = True
+    config_sections = ("ppo", "cac")
 
     def __init__(
         self, config: TrainConfig, system: ControlAffineSystem, generators: Generators

@@ -20,6 +20,8 @@ from cac.sim.rewards import MetricReward, RewardFn, RewardForm
 class FixedMetricAlgorithm(PPOAlgorithm):
     """PPO on the metric reward of Eq. (10) with M = s·I."""
 
+    config_sections = ("ppo", "cac")
+
     def reward(self) -> RewardFn:
         scale, n = self.config.cac.metric_scale, self.system.n
 

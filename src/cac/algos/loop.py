@@ -94,7 +94,8 @@ def prepare_run_dir(
                 raise ValueError(
                     f"{run.root} already holds a run; pass --resume or use another --out"
                 )
-            changes = config_diff(read_json(run.config), wanted)
+            used = algorithm_class(config.algo).used_config
+            changes = config_diff(used(read_json(run.config)), used(wanted))
             if changes:
                 raise ValueError(
                     f"{run.root} holds a run with a different config; cannot resume it "

@@ -25,6 +25,7 @@ class LQRAlgorithm(FittedAlgorithm):
     """δu = −K e with K from the CARE of the learned model linearised at the reference."""
 
     fits_dynamics = True
+    config_sections = ("lqr", "cac.dynamics")
 
     def fit(self, run: RunPaths, fit: FitResult | None, log: Callable[[str], None]) -> None:
         """Nothing beyond the model: the gains are solved while the controller runs."""
@@ -38,6 +39,7 @@ class SDLQRAlgorithm(FittedAlgorithm):
     """LQR on a learned state-dependent factorisation f̂(x) − f̂(x*) ≈ A_f(x, x*) e."""
 
     fits_dynamics = True
+    config_sections = ("lqr", "sd_lqr", "cac.dynamics")
 
     def fit(self, run: RunPaths, fit: FitResult | None, log: Callable[[str], None]) -> None:
         if fit is None:

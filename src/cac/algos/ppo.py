@@ -24,6 +24,8 @@ from cac.systems.base import ControlAffineSystem
 class PPOAlgorithm(RolloutAlgorithm):
     """A Gaussian actor and a critic updated by clipped PPO on every rollout."""
 
+    config_sections = ("ppo",)
+
     def __init__(
         self, config: TrainConfig, system: ControlAffineSystem, generators: Generators
     ) -> None:

@@ -104,6 +104,7 @@ def check_existing(jobs: Sequence[Job], force: bool = False) -> list[str]:
     ``DIR.replaced-K``, and the job trains afresh. Returns the directories moved aside.
     """
     from cac.algos.config import config_diff, to_dict
+    from cac.algos.registry import algorithm_class
     from cac.rundir import RunPaths, read_json
 
     stale = []
@@ -111,7 +112,9 @@ def check_existing(jobs: Sequence[Job], force: bool = False) -> list[str]:
         run = RunPaths.of(job.out)
         if not run.config.is_file():
             continue
-        changes = config_diff(read_json(run.config), to_dict(job.config()))
+        wanted = job.config()
+        used = algorithm_class(wanted.algo).used_config
+        changes = config_diff(used(read_json(run.config)), used(to_dict(wanted)))
         if changes:
             stale.append((job, changes))
     if stale and not force:

@@ -1,15 +1,16 @@
 """Choose issue 12's defaults on the validation bank: the same effort for CAC, PPO and the
 fixed-metric control (SPEC §13.1–§13.2).
 
+    python benchmarks/contraction_tuning.py --study lr --seeds 3  # stage 1: PPO's update
     python benchmarks/contraction_tuning.py [--systems car,turtlebot] [--seeds 2] [--workers 2]
     python benchmarks/contraction_tuning.py --study geometry  # the quick preset's batch shape
 
 Every method gets the same number of configurations, each trained with the ``quick`` preset
-and the same seeds through one resumable sweep (``benchmarks/runs/tuning/CONFIG/``): rerun the
-same command to continue or to add seeds. The table ranks configurations by **validation-bank**
-MAUC only (``summary.json``'s ``validation_mauc``: the best checkpoint's score on the
-validation bank); the test bank is not read, so choosing on this table does not tune on it.
-Writes ``benchmarks/results/contraction_tuning.{md,json}``.
+and the same seeds through one resumable sweep (``benchmarks/runs/tuning-STUDY/CONFIG/``):
+rerun the same command to continue or to add seeds. The table ranks configurations by
+**validation-bank** MAUC only (``summary.json``'s ``validation_mauc``: the best checkpoint's
+score on the validation bank); the test bank is not read, so choosing on this table does not
+tune on it. Writes ``benchmarks/results/contraction_tuning.{md,json}``.
 """
 
 from __future__ import annotations
@@ -40,18 +41,29 @@ SCALE_FREE = {
 whole rollout (16 × 1024 states a phase in the quick preset) after a warm-up, the eigenvalue
 form of L_PD and a squared ‖C_W2‖."""
 
-CONFIGS: dict[str, tuple[str, dict[str, Any]]] = {
-    "cac-first-round": ("cac", {}),
-    "cac-scale-free": ("cac", SCALE_FREE),
-    "cac-scale-free-distance": ("cac", {**SCALE_FREE, "cac.reward_form": "distance"}),
-    "fixed-s5": ("cac-fixed-metric", {}),
-    "fixed-s5-distance": ("cac-fixed-metric", {"cac.reward_form": "distance"}),
-    "fixed-s20": ("cac-fixed-metric", {"cac.metric_scale": 20.0}),
-    "ppo-default": ("ppo", {}),
+LEARNING_RATE: dict[str, tuple[str, dict[str, Any]]] = {
+    "ppo-lr3e-4": ("ppo", {}),
     "ppo-lr1e-3": ("ppo", {"ppo.lr_actor": 1e-3}),
-    "ppo-std0.1": ("ppo", {"ppo.init_std": 0.1}),
+    "ppo-lr2e-3": ("ppo", {"ppo.lr_actor": 2e-3}),
 }
-"""Configuration name → (sweep method, overrides): three for each method."""
+"""Stage 1: PPO's three configurations, the actor's learning rate (the first round's tuning
+found it the one PPO knob that mattered). The winner's rate is the update every method of
+stage 2 uses: CAC and the fixed metric are PPO with another reward, so they share its update."""
+
+SHARED: dict[str, Any] = {}
+"""Stage 2's PPO update, chosen by stage 1 (empty: the defaults)."""
+
+CONFIGS: dict[str, tuple[str, dict[str, Any]]] = {
+    "fixed-s5": ("cac-fixed-metric", {**SHARED}),
+    "fixed-s5-distance": ("cac-fixed-metric", {**SHARED, "cac.reward_form": "distance"}),
+    "fixed-s20": ("cac-fixed-metric", {**SHARED, "cac.metric_scale": 20.0}),
+    "cac-s5": ("cac", {**SHARED, **SCALE_FREE}),
+    "cac-s5-distance": ("cac", {**SHARED, **SCALE_FREE, "cac.reward_form": "distance"}),
+    "cac-s20": ("cac", {**SHARED, **SCALE_FREE, "cac.metric_scale": 20.0}),
+}
+"""Stage 2: three reward configurations each for the fixed metric and CAC, in pairs: each CAC
+configuration has the fixed metric's of the same scale (trace n·s) and form, so a pair's
+difference is what learning the metric adds. Three for PPO are stage 1's."""
 
 GEOMETRY: dict[str, tuple[str, dict[str, Any]]] = {
     "ppo-mb4096": ("ppo", {}),
@@ -65,7 +77,7 @@ GEOMETRY: dict[str, tuple[str, dict[str, Any]]] = {
 """Issue 12 item 7: the quick preset's PPO batch geometry (16 384 transitions per update in every
 row), chosen on PPO and then checked, before and after, on CAC and the fixed-metric control."""
 
-STUDIES = {"contraction": CONFIGS, "geometry": GEOMETRY}
+STUDIES = {"lr": LEARNING_RATE, "contraction": CONFIGS, "geometry": GEOMETRY}
 
 
 def _selection(done: list[dict[str, Any]]) -> dict[str, float | None]:
@@ -98,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         default="",
         help="extra configurations NAME=METHOD:KEY=VALUE;KEY=VALUE (e.g. the winner on CAC)",
     )
-    parser.add_argument("--out", default=None, help="default: benchmarks/runs/tuning[-STUDY]")
+    parser.add_argument("--out", default=None, help="default: benchmarks/runs/tuning-STUDY")
     parser.add_argument("--results", default="benchmarks/results")
     parser.add_argument(
         "--report-only",
@@ -112,10 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         name, _, spec = extra.partition("=")
         method, _, pairs = spec.partition(":")
         configs[name] = (method, dict(p.split("=", 1) for p in pairs.split(";") if p))
-    default_out = "benchmarks/runs/tuning" + (
-        "" if args.study == "contraction" else "-" + args.study
-    )
-    root = Path(args.out or default_out)
+    root = Path(args.out or f"benchmarks/runs/tuning-{args.study}")
     jobs = []
     for name, (method, overrides) in configs.items():
         jobs += plan(systems, [method], range(args.seeds), "quick", root / name, overrides)

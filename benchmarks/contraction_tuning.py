@@ -25,7 +25,7 @@ import numpy as np
 import pandas as pd
 
 from cac.eval.metrics import mean_ci95
-from cac.experiments.sweep import finished_record, plan, run_sweep
+from cac.experiments.sweep import check_existing, finished_record, plan, run_sweep
 from cac.rundir import RunPaths
 from cac.runtime import machine_info, write_report
 
@@ -42,7 +42,7 @@ whole rollout (16 × 1024 states a phase in the quick preset) after a warm-up, t
 form of L_PD and a squared ‖C_W2‖."""
 
 LEARNING_RATE: dict[str, tuple[str, dict[str, Any]]] = {
-    "ppo-lr3e-4": ("ppo", {}),
+    "ppo-lr3e-4": ("ppo", {"ppo.lr_actor": 3e-4}),
     "ppo-lr1e-3": ("ppo", {"ppo.lr_actor": 1e-3}),
     "ppo-lr2e-3": ("ppo", {"ppo.lr_actor": 2e-3}),
 }
@@ -51,7 +51,8 @@ found it the one PPO knob that mattered). The winner's rate is the update every 
 stage 2 uses: CAC and the fixed metric are PPO with another reward, so they share its update."""
 
 SHARED: dict[str, Any] = {}
-"""Stage 2's PPO update, chosen by stage 1 (empty: the defaults)."""
+"""Stage 2's PPO update beyond the preset's. Empty: stage 1 chose ``ppo.lr_actor = 2e-3``,
+which the quick preset now holds."""
 
 CONFIGS: dict[str, tuple[str, dict[str, Any]]] = {
     "fixed-s5": ("cac-fixed-metric", {**SHARED}),
@@ -129,6 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, (method, overrides) in configs.items():
         jobs += plan(systems, [method], range(args.seeds), "quick", root / name, overrides)
     if args.report_only:
+        check_existing(jobs)  # never tabulate a run of another config than the one named
         results = [finished_record(job) for job in jobs]
     else:
         results = run_sweep(jobs, root, workers=args.workers)

@@ -10,7 +10,10 @@ it on the transitions its dynamics model is fitted to.
   2M steps (Car, TurtleBot), 3M (PVTOL, NeuralLander, Quadrotor). The batch shape was chosen
   on the validation bank (``benchmarks/results/geometry_tuning.md``): the first round's
   256 × 64 with minibatches of 4096 took ~40 small steps per update and stopped improving
-  late (validation MAUC 1.33 and 2.90 against 1.20 and 2.07, Car and TurtleBot, PPO).
+  late (validation MAUC 1.33 and 2.90 against 1.20 and 2.07, Car and TurtleBot, PPO). Its
+  actor learning rate, 2e-3 (the paper's 3e-4 takes too small steps at this shape: mean KL
+  0.004 against the 0.03 target), is the best of three on PPO (``lr_tuning.md``: 1.13 and 1.80
+  against 1.20 and 2.07); CAC and the fixed metric share PPO's update.
 - ``paper``: the paper's Table 2 with its update batch of 4 environments × 256 steps
   (minibatches of 256) and the budgets of the authors' code (SPEC §11): 15M steps (Car, PVTOL;
   TurtleBot, for which no budget is published), 31M (NeuralLander), 93M (Quadrotor).
@@ -71,6 +74,7 @@ def _overrides(name: str, system: str) -> dict[str, Any]:
             "ppo.num_envs": 64,
             "ppo.rollout_steps": 256,
             "ppo.minibatch_size": 1024,
+            "ppo.lr_actor": 2e-3,
             "eval_every": 5,
             "checkpoint_every": 5,
             "cac.dynamics.steps": 1500,

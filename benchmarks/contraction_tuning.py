@@ -54,13 +54,15 @@ SHARED: dict[str, Any] = {}
 """Stage 2's PPO update beyond the preset's. Empty: stage 1 chose ``ppo.lr_actor = 2e-3``,
 which the quick preset now holds."""
 
+SQUARED = {"cac.reward_form": "squared"}
+DISTANCE = {"cac.reward_form": "distance"}
 CONFIGS: dict[str, tuple[str, dict[str, Any]]] = {
-    "fixed-s5": ("cac-fixed-metric", {**SHARED}),
-    "fixed-s5-distance": ("cac-fixed-metric", {**SHARED, "cac.reward_form": "distance"}),
-    "fixed-s20": ("cac-fixed-metric", {**SHARED, "cac.metric_scale": 20.0}),
-    "cac-s5": ("cac", {**SHARED, **SCALE_FREE}),
-    "cac-s5-distance": ("cac", {**SHARED, **SCALE_FREE, "cac.reward_form": "distance"}),
-    "cac-s20": ("cac", {**SHARED, **SCALE_FREE, "cac.metric_scale": 20.0}),
+    "fixed-s5": ("cac-fixed-metric", {**SHARED, **SQUARED}),
+    "fixed-s5-distance": ("cac-fixed-metric", {**SHARED, **DISTANCE}),
+    "fixed-s20": ("cac-fixed-metric", {**SHARED, **SQUARED, "cac.metric_scale": 20.0}),
+    "cac-s5": ("cac", {**SHARED, **SCALE_FREE, **SQUARED}),
+    "cac-s5-distance": ("cac", {**SHARED, **SCALE_FREE, **DISTANCE}),
+    "cac-s20": ("cac", {**SHARED, **SCALE_FREE, **SQUARED, "cac.metric_scale": 20.0}),
 }
 """Stage 2: three reward configurations each for the fixed metric and CAC, in pairs: each CAC
 configuration has the fixed metric's of the same scale (trace n·s) and form, so a pair's

@@ -64,10 +64,13 @@ def test_run_directory_contents_and_budget(tmp_path):
     assert dynamics_steps > 0
     assert summary["env_steps"] == dynamics_steps + len(metrics) * 16 * 16
     assert metrics["validation_mauc"].notna().any()
-    # The CMG is counted: one step per phase, a phase every 3rd update, 64 states a step.
-    phases = -(-len(metrics) // 3)
-    assert summary["cmg_steps"] == phases and summary["cmg_samples"] == 64 * phases
-    assert metrics["cmg_steps"].dropna().iloc[-1] == phases
+    # The CMG is counted: the warm-up, then 4 steps a phase (one pass over the 256 states),
+    # a phase every 3rd update, 64 states a step.
+    phases, warmup = -(-len(metrics) // 3), summary["cmg_warmup_steps_taken"]
+    assert 1 <= warmup <= 5
+    assert summary["cmg_steps"] == warmup + 4 * phases
+    assert summary["cmg_samples"] == 64 * summary["cmg_steps"]
+    assert metrics["cmg_steps"].dropna().iloc[-1] == summary["cmg_steps"]
     payload = load_checkpoint(run / "checkpoint.pt")
     assert payload["run"]["iteration"] == len(metrics)
     assert evaluate_run(run, "validation")["bank"] == "validation"
@@ -106,6 +109,19 @@ def test_config_validation_names_the_field():
     with pytest.raises(ValueError, match="unknown system"):
         TrainConfig(system="boat")
     assert from_dict(TrainConfig, to_dict(base)) == base
+
+
+def test_a_partial_section_keeps_its_parent_fields_defaults():
+    # CAC's CMG loss is not the paper's (SPEC §13.1); C3M's is. A partial cac.ccm keeps CAC's.
+    config = from_dict(TrainConfig, {"cac": {"ccm": {"lam": 1.0}}})
+    assert (config.cac.ccm.lam, config.cac.ccm.pd_form, config.cac.ccm.w2_squared) == (
+        1.0,
+        "max",
+        True,
+    )
+    assert (config.c3m.ccm.pd_form, config.c3m.ccm.w2_squared) == ("random", False)
+    with pytest.raises(ValueError, match=r"cac\.ccm\.lam must be positive"):
+        from_dict(TrainConfig, {"cac": {"ccm": {"lam": 0.0}}})
 
 
 def test_too_small_a_budget_is_an_error(tmp_path):

@@ -25,8 +25,12 @@ from cac.systems import check_system
 class CACConfig:
     """What CAC adds to PPO (Algorithm 1)."""
 
-    ccm: CCMLossConfig = field(default_factory=CCMLossConfig)
-    """The CMG loss of Eq. (9), with its entropy term."""
+    ccm: CCMLossConfig = field(
+        default_factory=lambda: CCMLossConfig(pd_form="max", w2_squared=True)
+    )
+    """The CMG loss of Eq. (9), with its entropy term. CAC's defaults differ from the paper's
+    (SPEC §13.1): the largest eigenvalue for L_PD (the paper's random directions under-report
+    violations ~20×) and a squared ‖C_W2‖."""
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
     """The model pre-training; its simulated steps count toward the run's budget. Its system
     and seed are always those of the run."""
@@ -36,15 +40,16 @@ class CACConfig:
     """States drawn from the latest rollout for one CMG gradient step."""
     ppo_updates_per_cmg: int = 3
     """Freeze-and-learn n: one CMG phase, then n PPO updates with the CMG frozen."""
-    cmg_steps: int = 1
-    """CMG gradient steps per CMG phase."""
-    cmg_warmup_steps: int = 0
+    cmg_steps: int = 16
+    """CMG gradient steps per CMG phase: 16 × 1 024 states is one pass over a rollout of
+    256 × 64 (or 64 × 256) transitions (SPEC §13.1; the first round took 1)."""
+    cmg_warmup_steps: int = 500
     """At most this many extra CMG gradient steps in the first phase, on the initial policy's
     rollout, before the first policy update (the warm-up)."""
     cmg_warmup_target: float = 0.0
     """The warm-up stops early once the CCM terms of Eq. (9) (without the entropy) average at
     or below this on its minibatch; 0 means once every condition holds with its margin."""
-    cmg_sampling: str = "replace"
+    cmg_sampling: str = "shuffle"
     """How a CMG step draws its ``cmg_batch`` states from the latest rollout: ``replace``
     (uniformly, with replacement) or ``shuffle`` (consecutive slices of a permutation, so
     N·T / cmg_batch steps see every state once; the frozen closed loop, f̂, B̂, B⊥, their
@@ -58,7 +63,7 @@ class CACConfig:
     metric_scale: float = 5.0
     """s: the metric of ``cac-fixed-metric`` is M = s·I, of trace n·s, the trace the reward's
     metric is normalised to with ``reward_metric = "normalised"`` (s = 5 was good on the Car)."""
-    reward_metric: str = "raw"
+    reward_metric: str = "normalised"
     """The M of Eq. (10): ``raw`` (the CMG's M = W⁻¹, whose scale Eq. 3–5 leave free, so the
     bounds on W set it) or ``normalised`` (M̄ = M·n·s / tr M, SPEC §13.1)."""
     reward_form: str = "squared"
@@ -223,13 +228,17 @@ def json_ready(value: Any) -> Any:
     return value
 
 
-def from_dict(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
-    """Build the dataclass ``cls`` from ``data``; unknown or ill-typed fields are named."""
+def from_dict(cls: type, data: dict[str, Any], prefix: str = "", default: Any = None) -> Any:
+    """Build the dataclass ``cls`` from ``data``; unknown or ill-typed fields are named.
+
+    A field missing from ``data`` takes its value in ``default`` (an instance of ``cls``), else
+    its declared default; a nested section's default is its parent field's (so CAC's CMG loss
+    keeps CAC's defaults where a partial ``cac.ccm`` is given)."""
     if not isinstance(data, dict):
         raise ValueError(f"{prefix.rstrip('.') or 'config'} must be a mapping")
     hints = typing.get_type_hints(cls)
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - known)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
     if unknown:
         raise ValueError(f"unknown config field {prefix}{unknown[0]}")
     values = {}
@@ -237,10 +246,16 @@ def from_dict(cls: type, data: dict[str, Any], prefix: str = "") -> Any:
         hint = hints[name]
         # A nested config class (is_dataclass alone would also accept an instance).
         if isinstance(hint, type) and dataclasses.is_dataclass(hint):
-            values[name] = from_dict(hint, raw, f"{prefix}{name}.")
+            factory = fields[name].default_factory
+            inner = getattr(default, name) if default is not None else None
+            if inner is None and factory is not dataclasses.MISSING:
+                inner = factory()
+            values[name] = from_dict(hint, raw, f"{prefix}{name}.", inner)
         else:
             values[name] = _coerce(hint, raw, f"{prefix}{name}")
     try:
+        if default is not None:
+            return dataclasses.replace(default, **values)
         return cls(**values)
     except ValueError as e:
         message = str(e)

@@ -20,7 +20,7 @@ from cac.sim.rewards import MetricReward, RewardFn, RewardForm
 class FixedMetricAlgorithm(PPOAlgorithm):
     """PPO on the metric reward of Eq. (10) with M = s·I."""
 
-    config_sections = ("ppo", "cac")
+    config_sections = ("ppo", "cac.metric_scale", "cac.reward_form")
 
     def reward(self) -> RewardFn:
         scale, n = self.config.cac.metric_scale, self.system.n

@@ -16,7 +16,12 @@ it on the transitions its dynamics model is fitted to.
   against 1.20 and 2.07); CAC and the fixed metric share PPO's update.
 - ``paper``: the paper's Table 2 with its update batch of 4 environments × 256 steps
   (minibatches of 256) and the budgets of the authors' code (SPEC §11): 15M steps (Car, PVTOL;
-  TurtleBot, for which no budget is published), 31M (NeuralLander), 93M (Quadrotor).
+  TurtleBot, for which no budget is published), 31M (NeuralLander), 93M (Quadrotor). One CMG
+  step per phase: its 1 024 states are the whole rollout.
+- In ``quick`` and ``paper``, CAC and the fixed metric reward the unsquared Riemannian distance,
+  r = 1/(1 + √(δxᵀMδx)): the best of three reward configurations for both methods on both tuned
+  systems (``contraction_tuning.md``: Car, TurtleBot, validation bank, 3 seeds). The other
+  systems were not tuned; they take it too.
 
 A system without budgets of its own (the Segway, the CartPole, a ``module:Class`` of yours) gets
 the Car's: 2M steps in ``quick``, 15M in ``paper``.
@@ -62,6 +67,8 @@ def _overrides(name: str, system: str) -> dict[str, Any]:
             "eval_every": 2,
             "checkpoint_every": 1,
             "cac.cmg_batch": 64,
+            "cac.cmg_steps": 4,
+            "cac.cmg_warmup_steps": 5,
             "cac.dynamics.steps": 5,
             "cac.dynamics.num_envs": 64,
             "cac.dynamics.train_transitions": 500,
@@ -75,6 +82,7 @@ def _overrides(name: str, system: str) -> dict[str, Any]:
             "ppo.rollout_steps": 256,
             "ppo.minibatch_size": 1024,
             "ppo.lr_actor": 2e-3,
+            "cac.reward_form": "distance",
             "eval_every": 5,
             "checkpoint_every": 5,
             "cac.dynamics.steps": 1500,
@@ -86,6 +94,8 @@ def _overrides(name: str, system: str) -> dict[str, Any]:
         "ppo.num_envs": 4,
         "ppo.rollout_steps": 256,
         "ppo.minibatch_size": 256,
+        "cac.cmg_steps": 1,
+        "cac.reward_form": "distance",
         "eval_every": 50,
         "checkpoint_every": 50,
     }

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, cast
+from typing import Any, ClassVar, cast
 
 from cac.algos.base import Generators, RolloutAlgorithm, check_trained_for
 from cac.algos.config import TrainConfig
@@ -24,7 +24,7 @@ from cac.systems.base import ControlAffineSystem
 class PPOAlgorithm(RolloutAlgorithm):
     """A Gaussian actor and a critic updated by clipped PPO on every rollout."""
 
-    config_sections = ("ppo",)
+    config_sections: ClassVar[tuple[str, ...] | None] = ("ppo",)
 
     def __init__(
         self, config: TrainConfig, system: ControlAffineSystem, generators: Generators

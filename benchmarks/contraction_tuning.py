@@ -4,6 +4,7 @@ fixed-metric control (SPEC §13.1–§13.2).
     python benchmarks/contraction_tuning.py --study lr --seeds 3  # stage 1: PPO's update
     python benchmarks/contraction_tuning.py [--systems car,turtlebot] [--seeds 2] [--workers 2]
     python benchmarks/contraction_tuning.py --study geometry  # the quick preset's batch shape
+    python benchmarks/contraction_tuning.py --study certificate --seeds 3  # item 4's remedies
 
 Every method gets the same number of configurations, each trained with the ``quick`` preset
 and the same seeds through one resumable sweep (``benchmarks/runs/tuning-STUDY/CONFIG/``):
@@ -25,7 +26,7 @@ import numpy as np
 import pandas as pd
 
 from cac.eval.metrics import mean_ci95
-from cac.experiments.sweep import check_existing, finished_record, plan, run_sweep
+from cac.experiments.sweep import Job, check_existing, finished_record, plan, run_sweep
 from cac.rundir import RunPaths
 from cac.runtime import machine_info, write_report
 
@@ -80,7 +81,24 @@ GEOMETRY: dict[str, tuple[str, dict[str, Any]]] = {
 """Issue 12 item 7: the quick preset's PPO batch geometry (16 384 transitions per update in every
 row), chosen on PPO and then checked, before and after, on CAC and the fixed-metric control."""
 
-STUDIES = {"lr": LEARNING_RATE, "contraction": CONFIGS, "geometry": GEOMETRY}
+CERTIFICATE: dict[str, tuple[str, dict[str, Any]]] = {
+    "cac": ("cac", {}),
+    "cac-actor-cert0.1": ("cac", {"cac.actor_certificate": 0.1}),
+    "cac-actor-cert1": ("cac", {"cac.actor_certificate": 1.0}),
+    "cac-checkpoint-cert0.8": ("cac", {"cac.checkpoint_certificate": 0.8}),
+}
+"""Issue 12 item 4: the two remedies for a closed loop that does not contract, each ablated
+against CAC as it is (the quick preset's defaults): a certificate penalty in the actor's loss
+at two weights, and certificate-aware checkpoint choice. The table adds each run's certificate
+on the test bank's visited states (``benchmarks/contraction.py``'s), as an outcome: the choice
+is made on validation MAUC alone."""
+
+STUDIES = {
+    "lr": LEARNING_RATE,
+    "contraction": CONFIGS,
+    "geometry": GEOMETRY,
+    "certificate": CERTIFICATE,
+}
 
 
 def _selection(done: list[dict[str, Any]]) -> dict[str, float | None]:
@@ -99,6 +117,24 @@ def _selection(done: list[dict[str, Any]]) -> dict[str, float | None]:
         "approx_kl": float(np.mean(kls)),
         "kl_stopped": float(np.mean(stops)),
         "best_is_last": float(np.mean(last)),
+    }
+
+
+def _certificates(done: list[dict[str, Any]], root: Path) -> dict[str, float | None]:
+    """Median over seeds of the test-bank certificate fractions (true model) and the mean test
+    MAUC: outcomes reported beside the choice, never used for it."""
+    from contraction import certificate  # this folder's headline benchmark, same certificate
+
+    found = [certificate(Job(**{k: r[k] for k in Job.__dataclass_fields__}), root) for r in done]
+    certs = [c["trajectory"]["true"] for c in found if c is not None]
+
+    def median(key: str) -> float | None:
+        return float(np.median([c[key] for c in certs])) if certs else None
+
+    return {
+        "C_M_fraction_true": median("C_M_negative_fraction"),
+        "closed_loop_fraction_true": median("closed_loop_contracting_fraction"),
+        "test_mauc": float(np.mean([r["summary"]["mauc_mean"] for r in done])) if done else None,
     }
 
 
@@ -148,6 +184,7 @@ def main(argv: list[str] | None = None) -> int:
             ]
             scores = np.array([r["summary"]["validation_mauc"] for r in done])
             mean, half = mean_ci95(scores) if scores.size else (None, None)
+            outcome = _certificates(done, root / name) if args.study == "certificate" else {}
             rows.append(
                 {
                     "config": name,
@@ -161,6 +198,7 @@ def main(argv: list[str] | None = None) -> int:
                     if done
                     else None,
                     **_selection(done),
+                    **outcome,
                 }
             )
     table = [
@@ -175,6 +213,13 @@ def main(argv: list[str] | None = None) -> int:
         score = row["validation_mauc"]
         return row["system"], row["method"], float("inf") if score is None else score
 
+    if args.study == "certificate":
+        table[2] += " C_M ≺ 0 (true, test) | closed loop contracts (true, test) | test MAUC |"
+        table[3] += "---:|---:|---:|"
+
+    def pct(value: float | None) -> str:
+        return "–" if value is None else f"{value:.0%}"
+
     for row in sorted(rows, key=rank):
         ci = f" ± {row['ci95']:.3f}" if row["ci95"] is not None else ""
         score = "–" if row["validation_mauc"] is None else f"{row['validation_mauc']:.3f}{ci}"
@@ -182,10 +227,17 @@ def main(argv: list[str] | None = None) -> int:
         kl = "–" if row["approx_kl"] is None else f"{row['approx_kl']:.4f}"
         stops = "–" if row["kl_stopped"] is None else f"{row['kl_stopped']:.0%}"
         last = "–" if row["best_is_last"] is None else f"{row['best_is_last']:.0%}"
-        table.append(
+        line = (
             f"| {row['system']} | {row['config']} | {row['method']} | {row['seeds']} | "
             f"{score} | {wall} | {kl} | {stops} | {last} |"
         )
+        if args.study == "certificate":
+            test = "–" if row["test_mauc"] is None else f"{row['test_mauc']:.3f}"
+            line += (
+                f" {pct(row['C_M_fraction_true'])} | {pct(row['closed_loop_fraction_true'])} |"
+                f" {test} |"
+            )
+        table.append(line)
     table += [
         "",
         "mean KL: the approximate KL of the policy updates (metrics.csv, mean over updates and",

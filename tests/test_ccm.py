@@ -3,7 +3,15 @@ import math
 import pytest
 import torch
 
-from cac.certificates.ccm import ClosedLoop, ccm_residuals, closed_loop, lie_derivatives, sym
+from cac.certificates.ccm import (
+    ClosedLoop,
+    ccm_residuals,
+    closed_loop,
+    feedback_C_M,
+    feedback_terms,
+    lie_derivatives,
+    sym,
+)
 from cac.certificates.losses import CCMLossConfig, ccm_loss, l_pd
 from cac.certificates.metric import (
     MetricGenerator,
@@ -101,6 +109,24 @@ def test_full_control_enters_the_flow_of_M():
     # For the car A does not depend on u (constant B), so only Ṁ can differ.
     assert not torch.allclose(a.C_M, b.C_M)
     torch.testing.assert_close(a.C_W1, b.C_W1)
+
+
+@pytest.mark.parametrize("name", ["turtlebot", "pvtol", "car"])
+def test_C_M_is_affine_in_the_control_and_its_gain(name):
+    """C₀ + Σⱼ uⱼGⱼ + sym(MBK) is Eq. (3)'s C_M for any u and K, also where B depends on x."""
+    system = make_system(name)
+    generator = torch.Generator().manual_seed(8)
+    x = random_states(system, 5, generator)
+    x_ref, u_ref = _reference(system, x, generator)
+    cmg = _cmg(system)
+    loop = closed_loop(system, x, x_ref, u_ref).detached()
+    u = torch.randn(2, 5, system.m, generator=generator, dtype=x.dtype)
+    K = torch.randn(2, 5, system.m, system.n, generator=generator, dtype=x.dtype)
+    with torch.no_grad():
+        got = feedback_C_M(feedback_terms(cmg.W, loop, x, LAM), u, K)
+        for s in range(2):
+            expected = ccm_residuals(cmg.W, loop._replace(u=u[s], K=K[s]), x, LAM).C_M
+            torch.testing.assert_close(got[s], expected)
 
 
 def test_metric_derivative_is_not_zero_and_changes_C_W1():
@@ -429,3 +455,46 @@ def test_structured_metric_checkpoint_round_trip(tmp_path):
     assert loaded.config.unactuated == (0, 1)
     x = random_states(car, 5, torch.Generator().manual_seed(2)).float()
     torch.testing.assert_close(loaded.W(x), cmg.W(x))
+
+
+def test_actor_certificate_penalty_is_the_certificate_of_the_current_policy():
+    """The penalty equals relu(λ_max(C_M)/m̄ + ε) of Eq. (3) with the policy's u and K taken by
+    closed_loop, and its gradient reaches the actor (through u and K) but not the critic."""
+    from cac.algos.cac import actor_certificate_penalty
+    from cac.models.policy import Critic, GaussianPolicy, PolicyConfig
+    from cac.rl.ppo import PPO, PPOConfig
+    from cac.sim.tracking import Observation
+
+    tb = make_system("turtlebot")
+    generator = torch.Generator().manual_seed(9)
+    torch.manual_seed(9)
+    x = random_states(tb, 6, generator).float()
+    x_ref, u_ref = (a.float() for a in _reference(tb, x.double(), generator))
+    t = torch.rand(6, 1, generator=generator)
+    policy = GaussianPolicy(PolicyConfig("turtlebot"), tb)
+    stack = PPO(policy, Critic(tb), PPOConfig()).stack
+    cmg = MetricGenerator.for_system(tb)
+    with torch.no_grad():
+        terms = feedback_terms(cmg.W, closed_loop(tb, x, x_ref, u_ref), x, LAM)
+    scale = torch.tensor([2.0])
+    penalty = actor_certificate_penalty(
+        Observation(*(a.unsqueeze(0) for a in (x, x_ref, u_ref, t))),
+        terms._make(a.unsqueeze(0) for a in terms),
+        scale,
+        weight=3.0,
+        margin=0.05,
+    )(stack)
+
+    loop = closed_loop(tb, x, x_ref, u_ref, policy.mean, t)
+    with torch.no_grad():
+        C_M = ccm_residuals(cmg.W, loop, x, LAM).C_M
+    expected = 3.0 * torch.relu(torch.linalg.eigvalsh(C_M)[:, -1] / 2.0 + 0.05).mean()
+    assert penalty.shape == (1,) and expected > 0
+    torch.testing.assert_close(penalty[0], expected, rtol=1e-4, atol=1e-5)
+    grads = torch.autograd.grad(penalty.sum(), stack.leaves, allow_unused=True)
+    reached = {
+        (slot.part, g is not None and bool(g.abs().max() > 0))
+        for slot, g in zip(stack.slots, grads, strict=True)
+        if "weight" in slot.name
+    }
+    assert reached == {(0, True), (1, False)}

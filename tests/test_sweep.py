@@ -310,6 +310,21 @@ def test_used_config_keeps_the_scalars_and_the_named_sections():
     assert fixed == {"metric_scale": 5.0, "reward_form": "squared"}
 
 
+def test_a_saved_config_that_predates_an_option_counts_it_at_its_default():
+    from cac.algos.config import TrainConfig, replace, to_dict
+    from cac.algos.registry import algorithm_class
+
+    cac = algorithm_class("cac")
+    wanted = TrainConfig(algo="cac")
+    older = to_dict(wanted)
+    del older["cac"]["actor_certificate"]  # written before the option existed
+    assert cac.config_changes(older, wanted) == []
+    penalised = replace(wanted, {"cac.actor_certificate": 1.0})
+    assert cac.config_changes(older, penalised) == ["cac.actor_certificate: 0.0 → 1.0"]
+    older["cac"]["gone"] = 1  # a field removed since: compared as saved, so named
+    assert "cac.gone: 1 → None" in cac.config_changes(older, wanted)
+
+
 def test_a_bad_set_key_is_refused_before_any_job_starts(tmp_path, capsys):
     out = tmp_path / "sweep"
     assert main(_sweep_argv(out, "--set", "ppo.bogus=1")) == 2

@@ -23,7 +23,7 @@ from typing import Any, ClassVar
 
 import torch
 
-from cac.algos.config import TrainConfig
+from cac.algos.config import TrainConfig, config_diff, from_dict, to_dict
 from cac.algos.fit_dynamics import FitResult
 from cac.eval.banks import EvalBank
 from cac.eval.controllers import Controller
@@ -99,6 +99,19 @@ class Algorithm(ABC):
             if last in source:
                 target[last] = source[last]
         return used
+
+    @classmethod
+    def config_changes(cls, saved: dict[str, Any], wanted: TrainConfig) -> list[str]:
+        """Where a run's saved ``config.json`` differs from ``wanted`` in what the method reads.
+
+        A field the saved config predates counts at today's default: a new option defaults to
+        the behaviour from before it existed, so older runs stay current. A saved config that
+        no longer parses is compared as it stands (its differences are then named)."""
+        try:
+            saved = to_dict(from_dict(TrainConfig, saved))
+        except ValueError:
+            pass
+        return config_diff(cls.used_config(saved), cls.used_config(to_dict(wanted)))
 
     @classmethod
     @abstractmethod

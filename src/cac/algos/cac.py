@@ -7,21 +7,30 @@ now frozen, metric and PPO updates the policy with the CMG frozen.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, cast
 
 import torch
 from torch import Tensor
+from torch.func import jvp, vmap
 
 from cac.algos.base import Generators
 from cac.algos.config import TrainConfig
 from cac.algos.ppo import PPOAlgorithm
-from cac.certificates.ccm import ClosedLoop, closed_loop
+from cac.certificates.ccm import (
+    ClosedLoop,
+    FeedbackTerms,
+    closed_loop,
+    feedback_C_M,
+    feedback_terms,
+)
 from cac.certificates.losses import ccm_loss
 from cac.certificates.metric import MetricGenerator, metric_inverse, save_metric
 from cac.certificates.statistics import condition_stats
 from cac.eval.banks import EvalBank
 from cac.eval.harness import Evaluation, visited_states
-from cac.rl.ppo import flatten
+from cac.rl.ppo import Regulariser, flatten
+from cac.rl.stack import LearnerStack
 from cac.rl.storage import Rollout
 from cac.rundir import RunPaths
 from cac.sim.rewards import (
@@ -30,10 +39,41 @@ from cac.sim.rewards import (
     RewardForm,
     normalise_trace,
 )
+from cac.sim.tracking import Observation
 from cac.systems.base import ControlAffineSystem
 
 CERTIFIED_STATES = 512
 """Visited validation states a checkpoint's certificate is checked on."""
+
+
+def actor_certificate_penalty(
+    obs: Observation, terms: FeedbackTerms, scale: Tensor, weight: float, margin: float
+) -> Regulariser:
+    """The actor's certificate penalty (``cac.actor_certificate``) at fixed states of S seeds.
+
+    obs: fields (S, P, ·); terms: C_M's parts (S, P, ...) under each seed's frozen metric and
+    model; scale: (S,) m̄ = mean tr M / n. The penalty of a stack of S policies is, per seed,
+    weight · mean over P of relu(λ_max(C_M(u, K)) / m̄ + margin), with u = u* + μ(x) and
+    K = ∂μ/∂x of the current parameters (one JVP per coordinate, vmapped), so its gradient
+    reaches the actor through both.
+    """
+    n = obs.x.shape[-1]
+    basis = torch.eye(n, dtype=obs.x.dtype).reshape(n, 1, 1, n).expand(n, *obs.x.shape)
+
+    def penalty(stack: LearnerStack) -> Tensor:
+        def mean_of(x: Tensor) -> Tensor:
+            return stack.mean(stack.features(Observation(x, *obs[1:])))
+
+        def along(e: Tensor) -> tuple[Tensor, Tensor]:
+            primal_tangent = jvp(mean_of, (obs.x,), (e,))
+            return primal_tangent[0], primal_tangent[1]
+
+        mu, dmu = vmap(along)(basis)  # (n, S, P, m) each
+        C_M = feedback_C_M(terms, obs.u_ref + mu[0], dmu.permute(1, 2, 3, 0))
+        top = torch.linalg.eigvalsh(C_M)[..., -1] / scale.unsqueeze(1)
+        return weight * torch.relu(top + margin).mean(1)
+
+    return penalty
 
 
 class CACAlgorithm(PPOAlgorithm):
@@ -143,6 +183,34 @@ class CACAlgorithm(PPOAlgorithm):
             if target is not None and conditions <= target:
                 break
         return parts
+
+    @classmethod
+    def regulariser(
+        cls, algorithms: Sequence[PPOAlgorithm], rollouts: Sequence[Rollout]
+    ) -> Regulariser | None:
+        learners = [cast(CACAlgorithm, a) for a in algorithms]
+        c = learners[0].config.cac
+        if c.actor_certificate <= 0:
+            return None
+        parts = [a.certificate_states(r) for a, r in zip(learners, rollouts, strict=True)]
+        obs = Observation(*(torch.stack(f) for f in zip(*(p[0] for p in parts), strict=True)))
+        terms = FeedbackTerms(*(torch.stack(f) for f in zip(*(p[1] for p in parts), strict=True)))
+        scale = torch.stack([p[2] for p in parts])
+        return actor_certificate_penalty(obs, terms, scale, c.actor_certificate, c.ccm.margin)
+
+    def certificate_states(self, rollout: Rollout) -> tuple[Observation, FeedbackTerms, Tensor]:
+        """``cac.actor_certificate_states`` states of ``rollout`` (drawn from the CMG's stream),
+        the parts of C_M there under the frozen model and metric, and m̄ = mean tr M / n."""
+        c = self.config.cac
+        obs = flatten(rollout.obs)
+        idx = torch.randperm(obs.x.shape[0], generator=self.generators["cmg"])
+        obs = Observation(*(f[idx[: c.actor_certificate_states]] for f in obs))
+        with torch.no_grad():
+            loop = closed_loop(self.model(), obs.x, obs.x_ref, obs.u_ref)
+            terms = feedback_terms(self.cmg.W, loop, obs.x, c.ccm.lam)
+            M = self.cmg.M(obs.x)
+        scale = M.diagonal(dim1=-2, dim2=-1).sum(-1).mean() / self.system.n
+        return obs, terms, scale
 
     def validation_figures(self, evaluation: Evaluation, bank: EvalBank) -> dict[str, float]:
         c = self.config.cac

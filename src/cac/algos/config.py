@@ -77,6 +77,14 @@ class CACConfig:
     certified when C_M ≺ 0 (under the learned model, at λ) holds on at least this fraction of
     512 states its policy visited on the validation bank, and a certified checkpoint is kept
     over any uncertified one (then the lower validation MAUC). 0: MAUC alone, the paper's rule."""
+    actor_certificate: float = 0.0
+    """Weight of a certificate penalty in the actor's loss (issue 12 item 4): at every PPO
+    minibatch step, the mean over ``actor_certificate_states`` states of the latest rollout of
+    relu(λ_max(C_M) / m̄ + ε), C_M of Eq. (3) under the learned model and the frozen metric with
+    the current policy's u and K = ∂u/∂x (m̄ = mean tr M / n, so the penalty is scale-free).
+    0: none, the paper's actor loss."""
+    actor_certificate_states: int = 256
+    """States, drawn anew for every PPO update, the actor's certificate penalty is taken on."""
 
     def __post_init__(self) -> None:
         if not 0 <= self.checkpoint_certificate <= 1:
@@ -85,7 +93,9 @@ class CACConfig:
             )
         if not self.cmg_lr > 0:
             raise ValueError(f"cac.cmg_lr must be positive, got {self.cmg_lr}")
-        for name in ("cmg_batch", "ppo_updates_per_cmg", "cmg_steps"):
+        if not self.actor_certificate >= 0:
+            raise ValueError(f"cac.actor_certificate must be >= 0, got {self.actor_certificate}")
+        for name in ("cmg_batch", "ppo_updates_per_cmg", "cmg_steps", "actor_certificate_states"):
             if getattr(self, name) < 1:
                 raise ValueError(f"cac.{name} must be at least 1, got {getattr(self, name)}")
         for name, choices in (

@@ -94,8 +94,7 @@ def prepare_run_dir(
                 raise ValueError(
                     f"{run.root} already holds a run; pass --resume or use another --out"
                 )
-            used = algorithm_class(config.algo).used_config
-            changes = config_diff(used(read_json(run.config)), used(wanted))
+            changes = algorithm_class(config.algo).config_changes(read_json(run.config), config)
             if changes:
                 raise ValueError(
                     f"{run.root} holds a run with a different config; cannot resume it "
@@ -350,7 +349,7 @@ class Trainer:
 
     def _load_checkpoint(self, path: Path) -> None:
         payload = load_checkpoint(path)
-        if payload["config"] != to_dict(self.config):
+        if algorithm_class(self.config.algo).config_changes(payload["config"], self.config):
             raise ValueError(f"{path} was written by a run with a different config")
         run = payload["run"]
         self.state = RunState(

@@ -14,7 +14,7 @@ from cac.models.policy import (
     load_policy,
     save_policy,
 )
-from cac.rl.ppo import PPO, ppo_update, stack_of
+from cac.rl.ppo import PPO, Regulariser, ppo_update, stack_of
 from cac.rl.stack import LearnerStack
 from cac.rl.storage import Rollout
 from cac.rundir import RunPaths
@@ -49,8 +49,19 @@ class PPOAlgorithm(RolloutAlgorithm):
     ) -> list[dict[str, float]]:
         learners = [cast(PPOAlgorithm, a) for a in algorithms]
         return ppo_update(
-            [a.ppo for a in learners], rollouts, [a.generators["ppo"] for a in learners]
+            [a.ppo for a in learners],
+            rollouts,
+            [a.generators["ppo"] for a in learners],
+            cls.regulariser(learners, rollouts),
         )
+
+    @classmethod
+    def regulariser(
+        cls, algorithms: Sequence[PPOAlgorithm], rollouts: Sequence[Rollout]
+    ) -> Regulariser | None:
+        """A term the seeds' actor-critic objective adds at every minibatch step (None: PPO's
+        own loss); built once per update from each seed's latest rollout."""
+        return None
 
     def state_dict(self) -> dict[str, Any]:
         return {"ppo": self.ppo.state_dict()}

@@ -151,3 +151,34 @@ def ccm_residuals(W_fn: MetricFn, loop: ClosedLoop, x: Tensor, lam: float) -> Re
     dB_j = loop.dB_dx.permute(2, 0, 1, 3)  # (m, N, n, n): ∂bⱼ/∂x
     C_W2 = Bp_T.unsqueeze(0) @ (dW_b - sym(dB_j @ W.unsqueeze(0))) @ Bp.unsqueeze(0)
     return Residuals(W, M, C_M, C_W1, C_W2.transpose(0, 1))
+
+
+class FeedbackTerms(NamedTuple):
+    """C_M of Eq. (3) at fixed states, metric and model as an affine function of the control u
+    and its gain K: C_M(u, K) = C₀ + Σⱼ uⱼGⱼ + sym(MBK) (Ṁ and A are linear in u)."""
+
+    C0: Tensor
+    """−M(∂_f W)M + sym(M ∂f/∂x) + 2λM: (N, n, n)."""
+    G: Tensor
+    """Gⱼ = −M(∂_{bⱼ}W)M + sym(M ∂bⱼ/∂x): (N, m, n, n)."""
+    MB: Tensor
+    """M B: (N, n, m)."""
+
+
+def feedback_terms(W_fn: MetricFn, loop: ClosedLoop, x: Tensor, lam: float) -> FeedbackTerms:
+    """The parts of C_M that do not depend on the controller, at x: (N, n); ``loop`` gives the
+    model's f, B and Jacobians (its u and K are not used)."""
+    directions = torch.cat((loop.f.unsqueeze(0), loop.B.permute(2, 0, 1)), dim=0)
+    W, dW = lie_derivatives(W_fn, x, directions)
+    M = metric_inverse(W)
+    C0 = -M @ dW[0] @ M + sym(M @ loop.df_dx) + 2 * lam * M
+    Mj = M.unsqueeze(1)
+    dB_j = loop.dB_dx.permute(0, 2, 1, 3)  # (N, m, n, n): ∂bⱼ/∂x
+    G = -Mj @ dW[1:].transpose(0, 1) @ Mj + sym(Mj @ dB_j)
+    return FeedbackTerms(C0, G, M @ loop.B)
+
+
+def feedback_C_M(terms: FeedbackTerms, u: Tensor, K: Tensor) -> Tensor:
+    """C_M(u, K) from :func:`feedback_terms`; u: (..., N, m), K: (..., N, m, n), the terms'
+    and the controller's leading dimensions (seeds, say) broadcast → (..., N, n, n)."""
+    return terms.C0 + (u[..., None, None] * terms.G).sum(-3) + sym(terms.MB @ K)

@@ -103,7 +103,6 @@ def check_existing(jobs: Sequence[Job], force: bool = False) -> list[str]:
     naming the differing fields; with ``force`` that directory is moved aside, to
     ``DIR.replaced-K``, and the job trains afresh. Returns the directories moved aside.
     """
-    from cac.algos.config import config_diff, to_dict
     from cac.algos.registry import algorithm_class
     from cac.rundir import RunPaths, read_json
 
@@ -113,8 +112,7 @@ def check_existing(jobs: Sequence[Job], force: bool = False) -> list[str]:
         if not run.config.is_file():
             continue
         wanted = job.config()
-        used = algorithm_class(wanted.algo).used_config
-        changes = config_diff(used(read_json(run.config)), used(to_dict(wanted)))
+        changes = algorithm_class(wanted.algo).config_changes(read_json(run.config), wanted)
         if changes:
             stale.append((job, changes))
     if stale and not force:

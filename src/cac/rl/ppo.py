@@ -11,7 +11,7 @@ A single run is the case S = 1.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple, cast
 
@@ -254,16 +254,22 @@ def _stacked(fields: Sequence[Tensor]) -> Tensor:
     return torch.stack([f.reshape(f.shape[0] * f.shape[1], *f.shape[2:]) for f in fields])
 
 
+Regulariser = Callable[[LearnerStack], Tensor]
+"""A term added to every seed's objective at each minibatch step: the stack → (S,) losses."""
+
+
 def ppo_update(
     learners: Sequence[PPO],
     rollouts: Sequence[Rollout],
     generators: Sequence[torch.Generator],
+    regulariser: Regulariser | None = None,
 ) -> list[dict[str, float]]:
     """K epochs of minibatch steps of each learner on its rollout, all S in one batched pass.
 
     Each seed draws its minibatch order from its own generator and stops at its own KL target
     (a stopped seed takes no further step and draws nothing more); its statistics are those a
-    run of that seed alone reports.
+    run of that seed alone reports. ``regulariser``, if given, is added to each seed's
+    objective at every step and reported as ``regulariser``.
     """
     stack = stack_of(learners)
     c = learners[0].config
@@ -305,6 +311,7 @@ def ppo_update(
     active, stopped = [True] * S, [False] * S
     steps = torch.zeros(S)
     totals = torch.zeros(len(PPOLosses._fields), S)
+    extra = torch.zeros(S)
     for _ in range(c.epochs):
         if not any(active):
             break
@@ -336,6 +343,10 @@ def ppo_update(
                 break
             mask = torch.tensor(active, dtype=torch.float32)
             objective = losses.policy - c.entropy_coef * losses.entropy + losses.value
+            if regulariser is not None:
+                penalty = regulariser(stack)
+                objective = objective + penalty
+                extra += mask * penalty.detach()
             grads = stack.gradients((mask * objective).sum())
             stack.clip_(grads, c.max_grad_norm)
             stack.adam_step_(grads, None if all(active) else mask.bool())
@@ -351,6 +362,8 @@ def ppo_update(
     for s in range(S):
         row = {name: float(means[i, s]) for i, name in enumerate(names)}
         row.update(minibatch_steps=float(steps[s]), kl_stopped=float(stopped[s]))
+        if regulariser is not None:
+            row["regulariser"] = float(extra[s] / steps[s].clamp(min=1))
         row["explained_variance"] = float(explained[s]) if var[s] > 0 else float("nan")
         stats.append(row)
     return stats

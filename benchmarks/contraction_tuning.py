@@ -5,6 +5,7 @@ fixed-metric control (SPEC §13.1–§13.2).
     python benchmarks/contraction_tuning.py [--systems car,turtlebot] [--seeds 2] [--workers 2]
     python benchmarks/contraction_tuning.py --study geometry  # the quick preset's batch shape
     python benchmarks/contraction_tuning.py --study certificate --seeds 3  # item 4's remedies
+    python benchmarks/contraction_tuning.py --study structure --systems car --seeds 3  # item 3
 
 Every method gets the same number of configurations, each trained with the ``quick`` preset
 and the same seeds through one resumable sweep (``benchmarks/runs/tuning-STUDY/CONFIG/``):
@@ -93,12 +94,22 @@ at two weights, and certificate-aware checkpoint choice. The table adds each run
 on the test bank's visited states (``benchmarks/contraction.py``'s), as an outcome: the choice
 is made on validation MAUC alone."""
 
+STRUCTURE: dict[str, tuple[str, dict[str, Any]]] = {
+    "cac": ("cac", {}),
+    "cac-structured": ("cac", {"cac.structured_metric": True}),
+}
+"""Issue 12 item 3: C3M's structured W (C_W2 = 0 by construction for a constant,
+coordinate-aligned B: Car, PVTOL, NeuralLander) against the free W, both at CAC's defaults."""
+
 STUDIES = {
     "lr": LEARNING_RATE,
     "contraction": CONFIGS,
     "geometry": GEOMETRY,
     "certificate": CERTIFICATE,
+    "structure": STRUCTURE,
 }
+WITH_CERTIFICATES = ("certificate", "structure")
+"""Studies of the certificate itself: their tables add each run's test-bank certificate."""
 
 
 def _selection(done: list[dict[str, Any]]) -> dict[str, float | None]:
@@ -184,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
             ]
             scores = np.array([r["summary"]["validation_mauc"] for r in done])
             mean, half = mean_ci95(scores) if scores.size else (None, None)
-            outcome = _certificates(done, root / name) if args.study == "certificate" else {}
+            outcome = _certificates(done, root / name) if args.study in WITH_CERTIFICATES else {}
             rows.append(
                 {
                     "config": name,
@@ -213,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
         score = row["validation_mauc"]
         return row["system"], row["method"], float("inf") if score is None else score
 
-    if args.study == "certificate":
+    if args.study in WITH_CERTIFICATES:
         table[2] += " C_M ≺ 0 (true, test) | closed loop contracts (true, test) | test MAUC |"
         table[3] += "---:|---:|---:|"
 
@@ -231,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
             f"| {row['system']} | {row['config']} | {row['method']} | {row['seeds']} | "
             f"{score} | {wall} | {kl} | {stops} | {last} |"
         )
-        if args.study == "certificate":
+        if args.study in WITH_CERTIFICATES:
             test = "–" if row["test_mauc"] is None else f"{row['test_mauc']:.3f}"
             line += (
                 f" {pct(row['C_M_fraction_true'])} | {pct(row['closed_loop_fraction_true'])} |"

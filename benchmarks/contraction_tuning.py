@@ -160,6 +160,9 @@ def main(argv: list[str] | None = None) -> int:
         default="",
         help="extra configurations NAME=METHOD:KEY=VALUE;KEY=VALUE (e.g. the winner on CAC)",
     )
+    parser.add_argument(
+        "--configs", default="", help="train or tabulate only these of the study's (comma list)"
+    )
     parser.add_argument("--out", default=None, help="default: benchmarks/runs/tuning-STUDY")
     parser.add_argument("--results", default="benchmarks/results")
     parser.add_argument(
@@ -170,6 +173,14 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     systems = [s for s in args.systems.split(",") if s]
     configs = dict(STUDIES[args.study])
+    if args.configs:
+        wanted = args.configs.split(",")
+        unknown = [c for c in wanted if c not in configs]
+        if unknown:
+            parser.error(
+                f"unknown configuration {unknown[0]!r}; the study has: {', '.join(configs)}"
+            )
+        configs = {name: configs[name] for name in wanted}
     for extra in (e for e in args.also.split(",") if e):
         name, _, spec = extra.partition("=")
         method, _, pairs = spec.partition(":")

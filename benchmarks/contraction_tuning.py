@@ -87,10 +87,15 @@ CERTIFICATE: dict[str, tuple[str, dict[str, Any]]] = {
     "cac-actor-cert0.1": ("cac", {"cac.actor_certificate": 0.1}),
     "cac-actor-cert1": ("cac", {"cac.actor_certificate": 1.0}),
     "cac-checkpoint-cert0.8": ("cac", {"cac.checkpoint_certificate": 0.8}),
+    "cac-actor-cert0.1-identity": (
+        "cac",
+        {"cac.actor_certificate": 0.1, "cac.actor_certificate_metric": "identity"},
+    ),
 }
 """Issue 12 item 4: the two remedies for a closed loop that does not contract, each ablated
 against CAC as it is (the quick preset's defaults): a certificate penalty in the actor's loss
-at two weights, and certificate-aware checkpoint choice. The table adds each run's certificate
+at two weights, and certificate-aware checkpoint choice; then the penalty with M = I, the
+ablation that removes the learned metric from it. The table adds each run's certificate
 on the test bank's visited states (``benchmarks/contraction.py``'s), as an outcome: the choice
 is made on validation MAUC alone."""
 

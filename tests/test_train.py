@@ -336,3 +336,22 @@ def test_cac_logs_and_requires_the_certificate_of_its_checkpoints(tmp_path):
     assert summary["best_certified"] == bool((fractions >= 1.0).any())
     with pytest.raises(ValueError, match=r"cac\.checkpoint_certificate"):
         preset_config("cac", "car", "smoke", **{"cac.checkpoint_certificate": 1.5})
+
+
+def test_actor_certificate_penalty_is_logged_and_changes_training(tmp_path):
+    """The penalty enters the actor's loss (so the run differs from CAC without it), is logged
+    per update, and its identity-metric ablation is another penalty; off, no column."""
+    plain = _train(tmp_path, "plain").train()
+    assert "regulariser" not in pd.read_csv(tmp_path / "plain" / "metrics.csv")
+    runs = {}
+    for metric in ("cmg", "identity"):
+        summary = _train(
+            tmp_path,
+            metric,
+            **{"cac.actor_certificate": 1.0, "cac.actor_certificate_metric": metric},
+        ).train()
+        logged = pd.read_csv(tmp_path / metric / "metrics.csv")["regulariser"]
+        assert logged.notna().all() and (logged >= 0).all() and logged.max() > 0
+        assert summary["mauc_mean"] != plain["mauc_mean"]
+        runs[metric] = logged
+    assert not runs["cmg"].equals(runs["identity"])

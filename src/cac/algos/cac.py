@@ -200,16 +200,25 @@ class CACAlgorithm(PPOAlgorithm):
 
     def certificate_states(self, rollout: Rollout) -> tuple[Observation, FeedbackTerms, Tensor]:
         """``cac.actor_certificate_states`` states of ``rollout`` (drawn from the CMG's stream),
-        the parts of C_M there under the frozen model and metric, and m̄ = mean tr M / n."""
+        the parts of C_M there under the frozen model and the penalty's metric (the CMG's, or
+        I), and m̄ = mean tr M / n."""
         c = self.config.cac
         obs = flatten(rollout.obs)
         idx = torch.randperm(obs.x.shape[0], generator=self.generators["cmg"])
         obs = Observation(*(f[idx[: c.actor_certificate_states]] for f in obs))
+        n = self.system.n
+        if c.actor_certificate_metric == "cmg":
+            W_fn = self.cmg.W
+        else:
+
+            def W_fn(x: Tensor) -> Tensor:
+                return torch.eye(n, dtype=x.dtype).expand(x.shape[0], n, n)
+
         with torch.no_grad():
             loop = closed_loop(self.model(), obs.x, obs.x_ref, obs.u_ref)
-            terms = feedback_terms(self.cmg.W, loop, obs.x, c.ccm.lam)
-            M = self.cmg.M(obs.x)
-        scale = M.diagonal(dim1=-2, dim2=-1).sum(-1).mean() / self.system.n
+            terms = feedback_terms(W_fn, loop, obs.x, c.ccm.lam)
+            M = metric_inverse(W_fn(obs.x))
+        scale = M.diagonal(dim1=-2, dim2=-1).sum(-1).mean() / n
         return obs, terms, scale
 
     def validation_figures(self, evaluation: Evaluation, bank: EvalBank) -> dict[str, float]:

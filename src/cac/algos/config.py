@@ -85,6 +85,10 @@ class CACConfig:
     0: none, the paper's actor loss."""
     actor_certificate_states: int = 256
     """States, drawn anew for every PPO update, the actor's certificate penalty is taken on."""
+    actor_certificate_metric: str = "cmg"
+    """The metric of the actor's certificate penalty: ``cmg`` (the learned M) or ``identity``
+    (M = I, Ṁ = 0: contraction of the closed loop in the Euclidean metric; the ablation that
+    removes the learned metric from the penalty)."""
 
     def __post_init__(self) -> None:
         if not 0 <= self.checkpoint_certificate <= 1:
@@ -103,6 +107,7 @@ class CACConfig:
             ("reward_metric", ("raw", "normalised")),
             ("reward_form", ("squared", "distance")),
             ("metric_sample", ("mean", "phase")),
+            ("actor_certificate_metric", ("cmg", "identity")),
         ):
             if getattr(self, name) not in choices:
                 raise ValueError(

@@ -43,7 +43,9 @@ def certificate(job: Job, root: Path) -> dict[str, Any] | None:
         return None
     cache = root / "certificates" / job.system / job.method / f"seed{job.seed}.json"
     if cache.is_file():
-        return json.loads(cache.read_text())
+        cached = json.loads(cache.read_text())
+        if "C_M_attainable_fraction" in cached["trajectory"]["true"]:
+            return cached  # else written before that figure existed: certify again
     from cac.algos.fit_dynamics import load_dynamics
     from cac.certificates.metric import load_metric
     from cac.experiments.certify import certify
@@ -93,6 +95,7 @@ def summarise(results: list[dict[str, Any]], root: Path) -> list[dict[str, Any]]
                 "iqm": interquartile_mean(mauc),
                 "C_M_fraction_learned": median("learned", "C_M_negative_fraction"),
                 "C_M_fraction_true": median("true", "C_M_negative_fraction"),
+                "C_M_attainable_true": median("true", "C_M_attainable_fraction"),
                 "closed_loop_fraction_true": median("true", "closed_loop_contracting_fraction"),
                 "cmg_steps": float(np.mean([r["summary"].get("cmg_steps", 0) for r in done])),
                 "wall_seconds": float(np.mean([r["summary"]["wall_seconds"] for r in done])),
@@ -108,18 +111,21 @@ def table(rows: list[dict[str, Any]]) -> list[str]:
     lines = [
         "Test-bank MAUC (100 references × 10 initial errors; mean ± 95% CI over seeds, "
         "interquartile mean), `quick` preset. C_M ≺ 0 and closed-loop contraction: median over "
-        f"seeds of the fraction of {STATES} visited test-bank states.",
+        f"seeds of the fraction of {STATES} visited test-bank states. Some K gives C_M ≺ 0: the "
+        "states where a gain exists that would certify with the run's metric and control "
+        "(Finsler's lemma; `cac certify`'s `C_M_attainable_fraction`).",
         "",
         "| system | method | seeds | test MAUC | IQM | C_M ≺ 0 (learned) | C_M ≺ 0 (true) "
-        "| closed loop contracts (true) | CMG steps | wall (s) |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| some K gives C_M ≺ 0 (true) | closed loop contracts (true) | CMG steps | wall (s) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         ci = "" if r["ci95"] is None else f" ± {r['ci95']:.3f}"
         lines.append(
             f"| {r['system']} | {r['method']} | {r['seeds']} | {r['test_mauc']:.3f}{ci} | "
             f"{r['iqm']:.3f} | {pct(r['C_M_fraction_learned'])} | {pct(r['C_M_fraction_true'])} "
-            f"| {pct(r['closed_loop_fraction_true'])} | {r['cmg_steps']:.0f} | "
+            f"| {pct(r['C_M_attainable_true'])} | {pct(r['closed_loop_fraction_true'])} "
+            f"| {r['cmg_steps']:.0f} | "
             f"{r['wall_seconds']:.0f} |"
         )
     return lines

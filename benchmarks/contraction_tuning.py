@@ -151,6 +151,7 @@ def _certificates(done: list[dict[str, Any]], root: Path) -> dict[str, float | N
 
     return {
         "C_M_fraction_true": median("C_M_negative_fraction"),
+        "C_M_attainable_true": median("C_M_attainable_fraction"),
         "closed_loop_fraction_true": median("closed_loop_contracting_fraction"),
         "test_mauc": float(np.mean([r["summary"]["mauc_mean"] for r in done])) if done else None,
     }
@@ -243,8 +244,11 @@ def main(argv: list[str] | None = None) -> int:
         return row["system"], row["method"], float("inf") if score is None else score
 
     if args.study in WITH_CERTIFICATES:
-        table[2] += " C_M ≺ 0 (true, test) | closed loop contracts (true, test) | test MAUC |"
-        table[3] += "---:|---:|---:|"
+        table[2] += (
+            " C_M ≺ 0 (true, test) | some K gives C_M ≺ 0 (true, test) "
+            "| closed loop contracts (true, test) | test MAUC |"
+        )
+        table[3] += "---:|---:|---:|---:|"
 
     def pct(value: float | None) -> str:
         return "–" if value is None else f"{value:.0%}"
@@ -263,8 +267,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.study in WITH_CERTIFICATES:
             test = "–" if row["test_mauc"] is None else f"{row['test_mauc']:.3f}"
             line += (
-                f" {pct(row['C_M_fraction_true'])} | {pct(row['closed_loop_fraction_true'])} |"
-                f" {test} |"
+                f" {pct(row['C_M_fraction_true'])} | {pct(row['C_M_attainable_true'])} |"
+                f" {pct(row['closed_loop_fraction_true'])} | {test} |"
             )
         table.append(line)
     table += [

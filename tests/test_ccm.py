@@ -383,6 +383,51 @@ def test_certificate_statistics_of_a_linear_closed_loop():
     assert conditions(make_system("turtlebot")) == ("C_M",)
 
 
+def test_no_gain_moves_the_part_of_C_M_along_W_B_perp():
+    car = make_system("car")
+    generator = torch.Generator().manual_seed(10)
+    x = random_states(car, 16, generator)
+    x_ref, u_ref = _reference(car, x, generator)
+    cmg = _cmg(car)
+    loop = closed_loop(car, x, x_ref, u_ref).detached()
+    with torch.no_grad():
+        a = ccm_residuals(cmg.W, loop, x, LAM)
+        b = ccm_residuals(cmg.W, loop._replace(K=torch.randn_like(loop.K)), x, LAM)
+    N = a.W @ loop.B_perp
+    assert not torch.allclose(a.C_M, b.C_M)
+    torch.testing.assert_close(N.mT @ a.C_M @ N, N.mT @ b.C_M @ N)
+
+
+@pytest.mark.parametrize(
+    ("W0", "attainable"),
+    # For ẋ = Ax + Bu, B⊥ = e₁ and a constant W: (WB⊥)ᵀC_M(WB⊥) = 2(AW)₁₁ + 2λW₁₁ = 2w₁₂ + w₁₁.
+    [([[1.0, -1.0], [-1.0, 2.0]], True), ([[1.0, 0.2], [0.2, 1.0]], False)],
+)
+def test_attainable_fraction_is_where_a_high_gain_certifies(W0, attainable):
+    """Finsler's lemma, constructively: where (WB⊥)ᵀC_M(WB⊥) ≺ 0 the gain K = −ρBᵀM, ρ large,
+    makes C_M ≺ 0; where it is not, no gain does."""
+    from cac.certificates.statistics import condition_stats
+    from cac.sim.tracking import Observation
+
+    system = Linear()
+    W = torch.tensor(W0)
+
+    class Constant:
+        def W(self, x_):
+            return W.to(x_).expand(x_.shape[0], 2, 2)
+
+    x = torch.tensor([[0.3, -0.2], [1.0, 2.0], [-0.5, 0.4]])
+    obs = Observation(x, torch.zeros_like(x), torch.zeros(3, 1), torch.zeros(3, 1))
+    gain = -1e3 * Linear.constant_B.float().T @ torch.linalg.inv(W)
+
+    def high(x_, x_ref_, u_ref_, t_):
+        return (x_ - x_ref_) @ gain.T
+
+    stats = condition_stats(system, Constant(), obs, high, LAM)
+    assert stats["C_M_attainable_fraction"] == float(attainable)
+    assert stats["C_M_negative_fraction"] == float(attainable)
+
+
 def test_cmg_warm_up_finds_a_ccm_of_a_linear_closed_loop():
     """ẋ = Ax + Bu with u = −K(x − x*): A − BK is Hurwitz with rate 0.6 > λ = 0.5, so a constant
     CCM exists; gradient steps on Eq. (9) find one (C_M ≺ 0 on held-out states)."""

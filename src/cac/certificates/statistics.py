@@ -56,7 +56,13 @@ def condition_stats(
 ) -> dict[str, Any]:
     """Fractions of states where C_M ≺ 0 (at λ and at λ/10) and C_W1 ≺ 0 hold, their largest
     eigenvalues, ‖C_W2‖, and how often the closed loop's Jacobian A + BK has all eigenvalues'
-    real parts below −λ. ``conditions`` names those that apply (C_M alone without drift)."""
+    real parts below −λ. ``conditions`` names those that apply (C_M alone without drift).
+
+    ``C_M_attainable_fraction``: states where *some* gain K would make C_M ≺ 0 at λ with this
+    metric and this control u. The part of C_M along the columns of W·B⊥, which span the null
+    space of (MB)ᵀ, does not depend on K; by Finsler's lemma a K exists iff that part,
+    (WB⊥)ᵀC_M(WB⊥), is ≺ 0. Where C_M ≺ 0 fails but this holds, the policy's gains are to
+    blame; where this fails too, the metric (or λ) is."""
     x, x_ref, u_ref, t = (field.float() for field in states)
     loop = closed_loop(model, x, x_ref, u_ref, policy, t).detached()
     with torch.no_grad():
@@ -67,6 +73,8 @@ def condition_stats(
         return torch.linalg.eigvalsh(0.5 * (C + C.transpose(-1, -2)))[..., -1]
 
     top_M, top_W1 = largest(res.C_M), largest(res.C_W1)
+    gain_free = res.W @ loop.B_perp  # (N, n, n − m)
+    top_free = largest(gain_free.transpose(-1, -2) @ res.C_M @ gain_free)
     w2 = torch.linalg.matrix_norm(res.C_W2).sum(-1)
     rate = closed_loop_rate(loop)
     return {
@@ -74,6 +82,7 @@ def condition_stats(
         "conditions": list(conditions(model)),
         "C_M_negative_fraction": float((top_M < 0).float().mean()),
         "C_M_negative_fraction_lam_over_10": float((largest(slow.C_M) < 0).float().mean()),
+        "C_M_attainable_fraction": float((top_free < 0).float().mean()),
         "C_W1_negative_fraction": float((top_W1 < 0).float().mean()),
         "C_M_max_eig": _quantiles(top_M),
         "C_W1_max_eig": _quantiles(top_W1),

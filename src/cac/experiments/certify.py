@@ -80,7 +80,8 @@ def format_report(report: dict[str, Any]) -> str:
             "C_W1, C_W2 are shown for reference only)"
         )
     lines.append(
-        f"{'states':<11}{'model':<9}{'C_M≺0':>7}{'@λ/10':>7}{'loop<−λ':>8}{'C_W1≺0':>8}"
+        f"{'states':<11}{'model':<9}{'C_M≺0':>7}{'@λ/10':>7}{'any K':>7}{'loop<−λ':>8}"
+        f"{'C_W1≺0':>8}"
         f"{'λmax C_M med/p95':>22}{'λmax C_W1 med/p95':>22}{'‖C_W2‖ med/p95':>20}"
     )
     for set_name in ("uniform", "trajectory"):
@@ -89,13 +90,15 @@ def format_report(report: dict[str, Any]) -> str:
             lines.append(
                 f"{set_name:<11}{model_name:<9}{s['C_M_negative_fraction']:>7.1%}"
                 f"{s['C_M_negative_fraction_lam_over_10']:>7.1%}"
+                f"{s['C_M_attainable_fraction']:>7.1%}"
                 f"{s['closed_loop_contracting_fraction']:>8.1%}"
                 f"{s['C_W1_negative_fraction']:>8.1%}"
                 f"{m['median']:>11.3g}/{m['p95']:<10.3g}{w1['median']:>11.3g}/{w1['p95']:<10.3g}"
                 f"{w2['median']:>9.3g}/{w2['p95']:<10.3g}"
             )
     lines.append(
-        "C_M≺0 at λ and at λ/10; loop<−λ: states where every eigenvalue of the closed loop's "
-        "Jacobian A + BK has real part below −λ"
+        "C_M≺0 at λ and at λ/10; any K: states where some gain would make C_M ≺ 0 with this "
+        "metric and control (Finsler's lemma); loop<−λ: states where every eigenvalue of the "
+        "closed loop's Jacobian A + BK has real part below −λ"
     )
     return "\n".join(lines)

@@ -92,14 +92,15 @@ CERTIFICATE: dict[str, tuple[str, dict[str, Any]]] = {
         {"cac.actor_certificate": 0.1, "cac.actor_certificate_metric": "identity"},
     ),
     "cac-lam0.1": ("cac", {"cac.ccm.lam": 0.1}),
+    "cac-lam0.1-actor-cert0.1": ("cac", {"cac.ccm.lam": 0.1, "cac.actor_certificate": 0.1}),
 }
 """Issue 12 item 4: the two remedies for a closed loop that does not contract, each ablated
 against CAC as it is (the quick preset's defaults): a certificate penalty in the actor's loss
 at two weights, and certificate-aware checkpoint choice; then the penalty with M = I, the
 ablation that removes the learned metric from it; and, for the TurtleBot, whose references move
-at 0.06–0.16 m/s, a CMG and certificate at the rate λ = 0.1 instead of 0.5. The table adds each
-run's certificate on the test bank's visited states (``benchmarks/contraction.py``'s), as an
-outcome: the choice is made on validation MAUC alone."""
+at 0.06–0.16 m/s, a CMG and certificate at the rate λ = 0.1 instead of 0.5, alone and with the
+penalty. The table adds each run's certificate on the test bank's visited states
+(``benchmarks/contraction.py``'s), as an outcome: the choice is made on validation MAUC alone."""
 
 STRUCTURE: dict[str, tuple[str, dict[str, Any]]] = {
     "cac": ("cac", {}),

@@ -139,18 +139,42 @@ def _selection(done: list[dict[str, Any]]) -> dict[str, float | None]:
     }
 
 
+def _validation_certificate(jobs: list[Job]) -> float | None:
+    """Median over seeds of the fraction of 1 024 states visited on the validation bank where
+    C_M ≺ 0 under the true model: the certificate a choice may use (the test bank's may not)."""
+    from cac.certificates.metric import load_metric
+    from cac.certificates.statistics import condition_stats
+    from cac.experiments.certify import trajectory_states
+    from cac.models.policy import load_policy
+    from cac.systems import make_system
+
+    fractions = []
+    for job in jobs:
+        run = RunPaths.of(job.out)
+        if not run.metric.is_file():
+            continue
+        system, policy = make_system(job.system), load_policy(run.policy)
+        states = trajectory_states(system, policy, 1024, job.seed, "validation")
+        stats = condition_stats(
+            system, load_metric(run.metric), states, policy.mean, job.config().cac.ccm.lam
+        )
+        fractions.append(stats["C_M_negative_fraction"])
+    return float(np.median(fractions)) if fractions else None
+
+
 def _certificates(done: list[dict[str, Any]], root: Path) -> dict[str, float | None]:
     """Median over seeds of the test-bank certificate fractions (true model) and the mean test
     MAUC: outcomes reported beside the choice, never used for it."""
     from contraction import certificate  # this folder's headline benchmark, same certificate
 
-    found = [certificate(Job(**{k: r[k] for k in Job.__dataclass_fields__}), root) for r in done]
-    certs = [c["trajectory"]["true"] for c in found if c is not None]
+    jobs = [Job(**{k: r[k] for k in Job.__dataclass_fields__}) for r in done]
+    certs = [c["trajectory"]["true"] for c in map(certificate, jobs, [root] * len(jobs)) if c]
 
     def median(key: str) -> float | None:
         return float(np.median([c[key] for c in certs])) if certs else None
 
     return {
+        "C_M_fraction_validation": _validation_certificate(jobs),
         "C_M_fraction_true": median("C_M_negative_fraction"),
         "C_M_attainable_true": median("C_M_attainable_fraction"),
         "closed_loop_fraction_true": median("closed_loop_contracting_fraction"),
@@ -246,10 +270,10 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.study in WITH_CERTIFICATES:
         table[2] += (
-            " C_M ≺ 0 (true, test) | some K gives C_M ≺ 0 (true, test) "
-            "| closed loop contracts (true, test) | test MAUC |"
+            " C_M ≺ 0 (true, validation) | C_M ≺ 0 (true, test) "
+            "| some K gives C_M ≺ 0 (true, test) | closed loop contracts (true, test) | test MAUC |"
         )
-        table[3] += "---:|---:|---:|---:|"
+        table[3] += "---:|---:|---:|---:|---:|"
 
     def pct(value: float | None) -> str:
         return "–" if value is None else f"{value:.0%}"
@@ -268,7 +292,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.study in WITH_CERTIFICATES:
             test = "–" if row["test_mauc"] is None else f"{row['test_mauc']:.3f}"
             line += (
-                f" {pct(row['C_M_fraction_true'])} | {pct(row['C_M_attainable_true'])} |"
+                f" {pct(row['C_M_fraction_validation'])} | {pct(row['C_M_fraction_true'])} |"
+                f" {pct(row['C_M_attainable_true'])} |"
                 f" {pct(row['closed_loop_fraction_true'])} | {test} |"
             )
         table.append(line)

@@ -22,6 +22,15 @@ it on the transitions its dynamics model is fitted to.
   r = 1/(1 + √(δxᵀMδx)): the best of three reward configurations for both methods on both tuned
   systems (``contraction_tuning.md``: Car, TurtleBot, validation bank, 3 seeds). The other
   systems were not tuned; they take it too.
+- In ``quick``, CAC's certificate (``certificate_tuning.md``, validation bank, 3 seeds): the
+  Car trains its actor with the certificate penalty at weight 0.1 (validation MAUC 0.978
+  against 1.004 without; C_M ≺ 0 on 98% of visited validation states against 84%). The
+  TurtleBot, whose references move at 0.06–0.16 m/s, asks for the rate λ = 0.1 instead of 0.5.
+  At λ = 0.5 no gain can certify with the metric its CMG learns (0% of visited states). Its
+  configurations tie on validation MAUC (all within the best's CI), and λ = 0.1 is the one whose
+  certificate holds (75% of validation states, against at most 5%). That tie-break was decided
+  after the table was seen. PVTOL, the NeuralLander, the Quadrotor and systems of your own were
+  not tuned; they take the Car's choice. ``paper`` keeps the paper's actor loss and λ.
 
 A system without budgets of its own (the Segway, the CartPole, a ``module:Class`` of yours) gets
 the Car's: 2M steps in ``quick``, 15M in ``paper``.
@@ -76,7 +85,11 @@ def _overrides(name: str, system: str) -> dict[str, Any]:
             "cac.dynamics.hidden": [32, 32],
         }
     if name == "quick":
+        certificate: dict[str, Any] = (
+            {"cac.ccm.lam": 0.1} if system == "turtlebot" else {"cac.actor_certificate": 0.1}
+        )
         return {
+            **certificate,
             "total_steps": _QUICK_STEPS.get(system, _QUICK_STEPS[_DEFAULT_BUDGET]),
             "ppo.num_envs": 64,
             "ppo.rollout_steps": 256,

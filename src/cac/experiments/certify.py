@@ -22,10 +22,14 @@ from cac.systems.base import ControlAffineSystem
 
 
 def trajectory_states(
-    system: ControlAffineSystem, policy: GaussianPolicy | None, count: int, seed: int
+    system: ControlAffineSystem,
+    policy: GaussianPolicy | None,
+    count: int,
+    seed: int,
+    bank_name: str = "test",
 ) -> Observation:
-    """States where the controller acted on the test bank (δu = 0 without a policy)."""
-    bank = make_bank(system, "test")
+    """States where the controller acted on a bank (δu = 0 without a policy)."""
+    bank = make_bank(system, bank_name)
     controller = OpenLoop(system.m) if policy is None else PolicyController(policy)
     return visited_states(
         bank, rollout(system, controller, bank), count, torch.Generator().manual_seed(seed)

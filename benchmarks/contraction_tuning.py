@@ -56,15 +56,22 @@ SHARED: dict[str, Any] = {}
 """Stage 2's PPO update beyond the preset's. Empty: stage 1 chose ``ppo.lr_actor = 2e-3``,
 which the quick preset now holds."""
 
+BEFORE_CERTIFICATE = {"cac.actor_certificate": 0.0, "cac.ccm.lam": 0.5}
+"""CAC's actor loss and rate before the certificate study chose the quick preset's (the penalty
+off, λ = 0.5 on every system): the studies that ran before it are pinned to them."""
+
 SQUARED = {"cac.reward_form": "squared"}
 DISTANCE = {"cac.reward_form": "distance"}
 CONFIGS: dict[str, tuple[str, dict[str, Any]]] = {
     "fixed-s5": ("cac-fixed-metric", {**SHARED, **SQUARED}),
     "fixed-s5-distance": ("cac-fixed-metric", {**SHARED, **DISTANCE}),
     "fixed-s20": ("cac-fixed-metric", {**SHARED, **SQUARED, "cac.metric_scale": 20.0}),
-    "cac-s5": ("cac", {**SHARED, **SCALE_FREE, **SQUARED}),
-    "cac-s5-distance": ("cac", {**SHARED, **SCALE_FREE, **DISTANCE}),
-    "cac-s20": ("cac", {**SHARED, **SCALE_FREE, **SQUARED, "cac.metric_scale": 20.0}),
+    "cac-s5": ("cac", {**SHARED, **SCALE_FREE, **SQUARED, **BEFORE_CERTIFICATE}),
+    "cac-s5-distance": ("cac", {**SHARED, **SCALE_FREE, **DISTANCE, **BEFORE_CERTIFICATE}),
+    "cac-s20": (
+        "cac",
+        {**SHARED, **SCALE_FREE, **SQUARED, "cac.metric_scale": 20.0, **BEFORE_CERTIFICATE},
+    ),
 }
 """Stage 2: three reward configurations each for the fixed metric and CAC, in pairs: each CAC
 configuration has the fixed metric's of the same scale (trace n·s) and form, so a pair's
@@ -83,19 +90,23 @@ GEOMETRY: dict[str, tuple[str, dict[str, Any]]] = {
 row), chosen on PPO and then checked, before and after, on CAC and the fixed-metric control."""
 
 CERTIFICATE: dict[str, tuple[str, dict[str, Any]]] = {
-    "cac": ("cac", {}),
-    "cac-actor-cert0.1": ("cac", {"cac.actor_certificate": 0.1}),
-    "cac-actor-cert1": ("cac", {"cac.actor_certificate": 1.0}),
-    "cac-checkpoint-cert0.8": ("cac", {"cac.checkpoint_certificate": 0.8}),
+    "cac": ("cac", BEFORE_CERTIFICATE),
+    "cac-actor-cert0.1": ("cac", {**BEFORE_CERTIFICATE, "cac.actor_certificate": 0.1}),
+    "cac-actor-cert1": ("cac", {**BEFORE_CERTIFICATE, "cac.actor_certificate": 1.0}),
+    "cac-checkpoint-cert0.8": ("cac", {**BEFORE_CERTIFICATE, "cac.checkpoint_certificate": 0.8}),
     "cac-actor-cert0.1-identity": (
         "cac",
-        {"cac.actor_certificate": 0.1, "cac.actor_certificate_metric": "identity"},
+        {
+            **BEFORE_CERTIFICATE,
+            "cac.actor_certificate": 0.1,
+            "cac.actor_certificate_metric": "identity",
+        },
     ),
-    "cac-lam0.1": ("cac", {"cac.ccm.lam": 0.1}),
+    "cac-lam0.1": ("cac", {**BEFORE_CERTIFICATE, "cac.ccm.lam": 0.1}),
     "cac-lam0.1-actor-cert0.1": ("cac", {"cac.ccm.lam": 0.1, "cac.actor_certificate": 0.1}),
 }
 """Issue 12 item 4: the two remedies for a closed loop that does not contract, each ablated
-against CAC as it is (the quick preset's defaults): a certificate penalty in the actor's loss
+against CAC as it was (``BEFORE_CERTIFICATE``): a certificate penalty in the actor's loss
 at two weights, and certificate-aware checkpoint choice; then the penalty with M = I, the
 ablation that removes the learned metric from it; and, for the TurtleBot, whose references move
 at 0.06–0.16 m/s, a CMG and certificate at the rate λ = 0.1 instead of 0.5, alone and with the
@@ -103,11 +114,12 @@ penalty. The table adds each run's certificate on the test bank's visited states
 (``benchmarks/contraction.py``'s), as an outcome: the choice is made on validation MAUC alone."""
 
 STRUCTURE: dict[str, tuple[str, dict[str, Any]]] = {
-    "cac": ("cac", {}),
-    "cac-structured": ("cac", {"cac.structured_metric": True}),
+    "cac": ("cac", BEFORE_CERTIFICATE),
+    "cac-structured": ("cac", {**BEFORE_CERTIFICATE, "cac.structured_metric": True}),
 }
 """Issue 12 item 3: C3M's structured W (C_W2 = 0 by construction for a constant,
-coordinate-aligned B: Car, PVTOL, NeuralLander) against the free W, both at CAC's defaults."""
+coordinate-aligned B: Car, PVTOL, NeuralLander) against the free W, both at CAC's defaults
+before the certificate study."""
 
 STUDIES = {
     "lr": LEARNING_RATE,

@@ -8,6 +8,7 @@ from cac.certificates.ccm import (
     ccm_residuals,
     closed_loop,
     feedback_C_M,
+    feedback_jacobian,
     feedback_terms,
     lie_derivatives,
     sym,
@@ -524,6 +525,7 @@ def test_actor_certificate_penalty_is_the_certificate_of_the_current_policy():
     scale = torch.tensor([2.0])
     penalty = actor_certificate_penalty(
         Observation(*(a.unsqueeze(0) for a in (x, x_ref, u_ref, t))),
+        feedback_jacobian(policy.encoder, x, x_ref, u_ref, t).detach().unsqueeze(0),
         terms._make(a.unsqueeze(0) for a in terms),
         scale,
         weight=3.0,

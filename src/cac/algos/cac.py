@@ -12,7 +12,6 @@ from typing import Any, cast
 
 import torch
 from torch import Tensor
-from torch.func import jvp, vmap
 
 from cac.algos.base import Generators
 from cac.algos.config import TrainConfig
@@ -22,6 +21,7 @@ from cac.certificates.ccm import (
     FeedbackTerms,
     closed_loop,
     feedback_C_M,
+    feedback_jacobian,
     feedback_terms,
 )
 from cac.certificates.losses import ccm_loss
@@ -47,29 +47,25 @@ CERTIFIED_STATES = 512
 
 
 def actor_certificate_penalty(
-    obs: Observation, terms: FeedbackTerms, scale: Tensor, weight: float, margin: float
+    obs: Observation,
+    d_features: Tensor,
+    terms: FeedbackTerms,
+    scale: Tensor,
+    weight: float,
+    margin: float,
 ) -> Regulariser:
     """The actor's certificate penalty (``cac.actor_certificate``) at fixed states of S seeds.
 
-    obs: fields (S, P, ·); terms: C_M's parts (S, P, ...) under each seed's frozen metric and
-    model; scale: (S,) m̄ = mean tr M / n. The penalty of a stack of S policies is, per seed,
+    obs: fields (S, P, ·); d_features: ∂features/∂x of the policy's fixed encoder there,
+    (S, P, d, n); terms: C_M's parts (S, P, ...) under each seed's frozen metric and model;
+    scale: (S,) m̄ = mean tr M / n. The penalty of a stack of S policies is, per seed,
     weight · mean over P of relu(λ_max(C_M(u, K)) / m̄ + margin), with u = u* + μ(x) and
-    K = ∂μ/∂x of the current parameters (one JVP per coordinate, vmapped), so its gradient
-    reaches the actor through both.
+    K = ∂μ/∂x of the current parameters, so its gradient reaches the actor through both.
     """
-    n = obs.x.shape[-1]
-    basis = torch.eye(n, dtype=obs.x.dtype).reshape(n, 1, 1, n).expand(n, *obs.x.shape)
 
     def penalty(stack: LearnerStack) -> Tensor:
-        def mean_of(x: Tensor) -> Tensor:
-            return stack.mean(stack.features(Observation(x, *obs[1:])))
-
-        def along(e: Tensor) -> tuple[Tensor, Tensor]:
-            primal_tangent = jvp(mean_of, (obs.x,), (e,))
-            return primal_tangent[0], primal_tangent[1]
-
-        mu, dmu = vmap(along)(basis)  # (n, S, P, m) each
-        C_M = feedback_C_M(terms, obs.u_ref + mu[0], dmu.permute(1, 2, 3, 0))
+        mu, gain = stack.mean_and_gain(stack.features(obs), d_features)
+        C_M = feedback_C_M(terms, obs.u_ref + mu, gain)
         top = torch.linalg.eigvalsh(C_M)[..., -1] / scale.unsqueeze(1)
         return weight * torch.relu(top + margin).mean(1)
 
@@ -194,14 +190,19 @@ class CACAlgorithm(PPOAlgorithm):
             return None
         parts = [a.certificate_states(r) for a, r in zip(learners, rollouts, strict=True)]
         obs = Observation(*(torch.stack(f) for f in zip(*(p[0] for p in parts), strict=True)))
-        terms = FeedbackTerms(*(torch.stack(f) for f in zip(*(p[1] for p in parts), strict=True)))
-        scale = torch.stack([p[2] for p in parts])
-        return actor_certificate_penalty(obs, terms, scale, c.actor_certificate, c.ccm.margin)
+        d_features = torch.stack([p[1] for p in parts])
+        terms = FeedbackTerms(*(torch.stack(f) for f in zip(*(p[2] for p in parts), strict=True)))
+        scale = torch.stack([p[3] for p in parts])
+        return actor_certificate_penalty(
+            obs, d_features, terms, scale, c.actor_certificate, c.ccm.margin
+        )
 
-    def certificate_states(self, rollout: Rollout) -> tuple[Observation, FeedbackTerms, Tensor]:
+    def certificate_states(
+        self, rollout: Rollout
+    ) -> tuple[Observation, Tensor, FeedbackTerms, Tensor]:
         """``cac.actor_certificate_states`` states of ``rollout`` (drawn from the CMG's stream),
-        the parts of C_M there under the frozen model and the penalty's metric (the CMG's, or
-        I), and m̄ = mean tr M / n."""
+        the Jacobian ∂features/∂x of the policy's fixed encoder there, the parts of C_M under
+        the frozen model and the penalty's metric (the CMG's, or I), and m̄ = mean tr M / n."""
         c = self.config.cac
         obs = flatten(rollout.obs)
         idx = torch.randperm(obs.x.shape[0], generator=self.generators["cmg"])
@@ -219,7 +220,8 @@ class CACAlgorithm(PPOAlgorithm):
             terms = feedback_terms(W_fn, loop, obs.x, c.ccm.lam)
             M = metric_inverse(W_fn(obs.x))
         scale = M.diagonal(dim1=-2, dim2=-1).sum(-1).mean() / n
-        return obs, terms, scale
+        d_features = feedback_jacobian(self.policy.encoder, *obs).detach()
+        return obs, d_features, terms, scale
 
     def validation_figures(self, evaluation: Evaluation, bank: EvalBank) -> dict[str, float]:
         c = self.config.cac

@@ -175,6 +175,30 @@ class LearnerStack:
         policy = self.pairs[0][0]
         return policy.encoder.u_scale * self._mlp(0, policy.net, features)
 
+    def mean_and_gain(self, features: Tensor, d_features: Tensor) -> tuple[Tensor, Tensor]:
+        """μ: (S, B, m) and its gain K = ∂μ/∂x: (S, B, m, n), from the features (S, B, d) and
+        their Jacobian ∂features/∂x (S, B, d, n), by forward tangents through the actor's
+        Linear and Tanh layers (one batched product per layer, not one pass per coordinate);
+        differentiable in the parameters."""
+        policy = self.pairs[0][0]
+        S, B, d, n = d_features.shape
+        h = features
+        tangent = d_features.transpose(2, 3).reshape(S, B * n, d)  # row b·n + k: ∂/∂xₖ at b
+        for index, layer in enumerate(policy.net):
+            if isinstance(layer, nn.Linear):
+                weight = self._by_name[(0, f"net.{index}.weight")]
+                bias = self._by_name[(0, f"net.{index}.bias")]
+                h = _linear(h, weight, bias)
+                tangent = _linear(tangent, weight, torch.zeros_like(bias))
+            elif isinstance(layer, nn.Tanh):
+                h = torch.tanh(h)
+                tangent = (1 - h * h).repeat_interleave(n, dim=1) * tangent
+            else:
+                raise TypeError(f"no tangent rule for a {type(layer).__name__} layer")
+        scale = policy.encoder.u_scale
+        gain = (scale * tangent).reshape(S, B, n, -1).transpose(2, 3)
+        return scale * h, gain
+
     def frozen_mean(self) -> Callable[[Observation], Tensor]:
         """μ of observation fields (S, N, ·) → (S, N, m) with today's parameters, for a
         collection during which they do not change: the weights are transposed into

@@ -122,8 +122,8 @@ def test_a_diverged_run_says_what_to_lower(tmp_path, capsys, monkeypatch):
 
     real_update = cac.algos.ppo.ppo_update
 
-    def diverging(learners, rollouts, generators):  # what a huge learning rate does to the actor
-        stats = real_update(learners, rollouts, generators)
+    def diverging(learners, rollouts, generators, regulariser=None):  # a huge learning rate
+        stats = real_update(learners, rollouts, generators, regulariser)
         with torch.no_grad():
             for learner in learners:
                 for p in learner.policy.parameters():

@@ -228,8 +228,8 @@ def test_a_diverged_seed_fails_alone_and_its_batch_goes_on(tmp_path, monkeypatch
 
     real_update = cac.algos.ppo.ppo_update
 
-    def second_diverges(learners, rollouts, generators):
-        stats = real_update(learners, rollouts, generators)
+    def second_diverges(learners, rollouts, generators, regulariser=None):
+        stats = real_update(learners, rollouts, generators, regulariser)
         if len(learners) == 2:
             with torch.no_grad():
                 for p in learners[1].policy.parameters():

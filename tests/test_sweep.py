@@ -325,6 +325,20 @@ def test_a_saved_config_that_predates_an_option_counts_it_at_its_default():
     assert "cac.gone: 1 → None" in cac.config_changes(older, wanted)
 
 
+def test_a_second_sweep_into_the_same_root_is_refused(tmp_path):
+    from cac.rundir import RunLock
+
+    jobs = plan(["car"], ["lqr"], [0], "smoke", tmp_path)
+    held = RunLock(tmp_path).acquire()  # a sweep already writing there
+    try:
+        with pytest.raises(RuntimeError, match="being written by another process"):
+            run_sweep(jobs, tmp_path, workers=1, progress=False)
+    finally:
+        held.release()
+    assert not (tmp_path / "runs").exists()  # nothing was trained or moved
+    assert run_sweep(jobs, tmp_path, workers=1, progress=False)[0]["status"] == "done"
+
+
 def test_a_bad_set_key_is_refused_before_any_job_starts(tmp_path, capsys):
     out = tmp_path / "sweep"
     assert main(_sweep_argv(out, "--set", "ppo.bogus=1")) == 2

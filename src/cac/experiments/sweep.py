@@ -32,7 +32,7 @@ from tqdm.auto import tqdm
 from cac.algos.config import TrainConfig
 from cac.algos.methods import METHODS
 from cac.io import write_json
-from cac.rundir import RunPaths
+from cac.rundir import RunLock, RunPaths
 
 BACKENDS = ("local", "ray")
 REPORT_SECONDS = 0.5
@@ -502,7 +502,8 @@ def run_sweep(
     force: bool = False,
     together: int | None = None,
 ) -> list[dict[str, Any]]:
-    """Run ``jobs`` on ``backend``; writes ``OUT/sweep.json`` after every finished job.
+    """Run ``jobs`` on ``backend``; writes ``OUT/sweep.json`` after every finished job. One
+    sweep writes to ``OUT`` at a time (``OUT/.lock``); a second is refused, naming the first.
 
     Each worker trains up to ``together`` seeds of one (system, method) in one process, as
     one batch (default: where that pays, :data:`BATCHING_MINIBATCH`, :func:`auto_together`,
@@ -516,32 +517,36 @@ def run_sweep(
         raise ValueError(f"unknown backend {backend!r}; choose from: {', '.join(BACKENDS)}")
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
-    check_existing(jobs, force)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    groups = batches(jobs, together, workers)
-    board = SweepProgress(jobs, f"sweep ({backend})", enabled=progress)
-    if backend == "local":
-        stream = _local(groups, workers, board.advance)
-    else:
-        stream = _ray(groups, workers, address)
-    results: list[dict[str, Any]] = []
-    start = time.perf_counter()
-    for result in stream:
-        results.append(result)
-        board.finish(result)
-        if on_result is not None:
-            on_result(result)
-        write_json(
-            out / "sweep.json",
-            {
-                "backend": backend,
-                "workers": workers,
-                "seeds_together": max(len(g) for g in groups),
-                "seconds": time.perf_counter() - start,
-                "jobs": len(jobs),
-                "results": sorted(results, key=lambda r: r["out"]),
-            },
-        )
-    board.close()
+    # One sweep per root at a time: a second would overwrite OUT/sweep.json with its own jobs.
+    lock = RunLock(out).acquire()
+    try:
+        check_existing(jobs, force)
+        groups = batches(jobs, together, workers)
+        board = SweepProgress(jobs, f"sweep ({backend})", enabled=progress)
+        if backend == "local":
+            stream = _local(groups, workers, board.advance)
+        else:
+            stream = _ray(groups, workers, address)
+        results: list[dict[str, Any]] = []
+        start = time.perf_counter()
+        for result in stream:
+            results.append(result)
+            board.finish(result)
+            if on_result is not None:
+                on_result(result)
+            write_json(
+                out / "sweep.json",
+                {
+                    "backend": backend,
+                    "workers": workers,
+                    "seeds_together": max(len(g) for g in groups),
+                    "seconds": time.perf_counter() - start,
+                    "jobs": len(jobs),
+                    "results": sorted(results, key=lambda r: r["out"]),
+                },
+            )
+        board.close()
+    finally:
+        lock.release()
     return sorted(results, key=lambda r: r["out"])

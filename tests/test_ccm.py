@@ -523,8 +523,10 @@ def test_actor_certificate_penalty_is_the_certificate_of_the_current_policy():
     with torch.no_grad():
         terms = feedback_terms(cmg.W, closed_loop(tb, x, x_ref, u_ref), x, LAM)
     scale = torch.tensor([2.0])
+    obs = Observation(*(a.unsqueeze(0) for a in (x, x_ref, u_ref, t)))
     penalty = actor_certificate_penalty(
-        Observation(*(a.unsqueeze(0) for a in (x, x_ref, u_ref, t))),
+        obs,
+        stack.features(obs),
         feedback_jacobian(policy.encoder, x, x_ref, u_ref, t).detach().unsqueeze(0),
         terms._make(a.unsqueeze(0) for a in terms),
         scale,

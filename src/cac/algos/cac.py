@@ -25,7 +25,12 @@ from cac.certificates.ccm import (
     feedback_terms,
 )
 from cac.certificates.losses import ccm_loss
-from cac.certificates.metric import MetricGenerator, metric_inverse, save_metric
+from cac.certificates.metric import (
+    MetricGenerator,
+    constant_metric,
+    metric_inverse,
+    save_metric,
+)
 from cac.certificates.statistics import condition_stats
 from cac.eval.banks import EvalBank
 from cac.eval.harness import Evaluation, visited_states
@@ -48,6 +53,7 @@ CERTIFIED_STATES = 512
 
 def actor_certificate_penalty(
     obs: Observation,
+    features: Tensor,
     d_features: Tensor,
     terms: FeedbackTerms,
     scale: Tensor,
@@ -56,15 +62,16 @@ def actor_certificate_penalty(
 ) -> Regulariser:
     """The actor's certificate penalty (``cac.actor_certificate``) at fixed states of S seeds.
 
-    obs: fields (S, P, ·); d_features: ∂features/∂x of the policy's fixed encoder there,
-    (S, P, d, n); terms: C_M's parts (S, P, ...) under each seed's frozen metric and model;
-    scale: (S,) m̄ = mean tr M / n. The penalty of a stack of S policies is, per seed,
-    weight · mean over P of relu(λ_max(C_M(u, K)) / m̄ + margin), with u = u* + μ(x) and
-    K = ∂μ/∂x of the current parameters, so its gradient reaches the actor through both.
+    obs: fields (S, P, ·); features: the policy's fixed encoder there, (S, P, d), and
+    d_features: their Jacobian ∂features/∂x, (S, P, d, n), both fixed for the update; terms:
+    C_M's parts (S, P, ...) under each seed's frozen metric and model; scale: (S,) m̄ =
+    mean tr M / n. The penalty of a stack of S policies is, per seed, weight · mean over P of
+    relu(λ_max(C_M(u, K)) / m̄ + margin), with u = u* + μ(x) and K = ∂μ/∂x of the current
+    parameters, so its gradient reaches the actor through both.
     """
 
     def penalty(stack: LearnerStack) -> Tensor:
-        mu, gain = stack.mean_and_gain(stack.features(obs), d_features)
+        mu, gain = stack.mean_and_gain(features, d_features)
         C_M = feedback_C_M(terms, obs.u_ref + mu, gain)
         top = torch.linalg.eigvalsh(C_M)[..., -1] / scale.unsqueeze(1)
         return weight * torch.relu(top + margin).mean(1)
@@ -193,8 +200,10 @@ class CACAlgorithm(PPOAlgorithm):
         d_features = torch.stack([p[1] for p in parts])
         terms = FeedbackTerms(*(torch.stack(f) for f in zip(*(p[2] for p in parts), strict=True)))
         scale = torch.stack([p[3] for p in parts])
+        # The encoder has no parameters: its features at these states serve every step.
+        features = learners[0].policy.encoder(*obs)
         return actor_certificate_penalty(
-            obs, d_features, terms, scale, c.actor_certificate, c.ccm.margin
+            obs, features, d_features, terms, scale, c.actor_certificate, c.ccm.margin
         )
 
     def certificate_states(
@@ -208,13 +217,7 @@ class CACAlgorithm(PPOAlgorithm):
         idx = torch.randperm(obs.x.shape[0], generator=self.generators["cmg"])
         obs = Observation(*(f[idx[: c.actor_certificate_states]] for f in obs))
         n = self.system.n
-        if c.actor_certificate_metric == "cmg":
-            W_fn = self.cmg.W
-        else:
-
-            def W_fn(x: Tensor) -> Tensor:
-                return torch.eye(n, dtype=x.dtype).expand(x.shape[0], n, n)
-
+        W_fn = self.cmg.W if c.actor_certificate_metric == "cmg" else constant_metric(n)
         with torch.no_grad():
             loop = closed_loop(self.model(), obs.x, obs.x_ref, obs.u_ref)
             terms = feedback_terms(W_fn, loop, obs.x, c.ccm.lam)

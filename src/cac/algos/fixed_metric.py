@@ -10,10 +10,8 @@ from __future__ import annotations
 
 from typing import cast
 
-import torch
-from torch import Tensor
-
 from cac.algos.ppo import PPOAlgorithm
+from cac.certificates.metric import constant_metric
 from cac.sim.rewards import MetricReward, RewardFn, RewardForm
 
 
@@ -23,9 +21,5 @@ class FixedMetricAlgorithm(PPOAlgorithm):
     config_sections = ("ppo", "cac.metric_scale", "cac.reward_form")
 
     def reward(self) -> RewardFn:
-        scale, n = self.config.cac.metric_scale, self.system.n
-
-        def constant(x: Tensor) -> Tensor:
-            return (scale * torch.eye(n, dtype=x.dtype)).expand(x.shape[0], n, n)
-
-        return MetricReward(constant, cast(RewardForm, self.config.cac.reward_form))
+        metric = constant_metric(self.system.n, self.config.cac.metric_scale)
+        return MetricReward(metric, cast(RewardForm, self.config.cac.reward_form))

@@ -236,6 +236,16 @@ def metric_inverse(W: Tensor) -> Tensor:
     return torch.cholesky_solve(eye, L)
 
 
+def constant_metric(n: int, scale: float = 1.0) -> Callable[[Tensor], Tensor]:
+    """The metric field x ↦ s·I: (N, n) → (N, n, n), the same at every state (the fixed-metric
+    control's reward, the identity ablation of the certificate penalty)."""
+
+    def field(x: Tensor) -> Tensor:
+        return (scale * torch.eye(n, dtype=x.dtype, device=x.device)).expand(x.shape[0], n, n)
+
+    return field
+
+
 def save_metric(
     path: str | Path, cmg: MetricGenerator, extra: dict[str, Any] | None = None
 ) -> None:

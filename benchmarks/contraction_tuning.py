@@ -104,13 +104,22 @@ CERTIFICATE: dict[str, tuple[str, dict[str, Any]]] = {
     ),
     "cac-lam0.1": ("cac", {**BEFORE_CERTIFICATE, "cac.ccm.lam": 0.1}),
     "cac-lam0.1-actor-cert0.1": ("cac", {"cac.ccm.lam": 0.1, "cac.actor_certificate": 0.1}),
+    "cac-actor-cert0.1-states64": (
+        "cac",
+        {
+            **BEFORE_CERTIFICATE,
+            "cac.actor_certificate": 0.1,
+            "cac.actor_certificate_states": 64,
+        },
+    ),
 }
 """Issue 12 item 4: the two remedies for a closed loop that does not contract, each ablated
 against CAC as it was (``BEFORE_CERTIFICATE``): a certificate penalty in the actor's loss
 at two weights, and certificate-aware checkpoint choice; then the penalty with M = I, the
 ablation that removes the learned metric from it; and, for the TurtleBot, whose references move
 at 0.06–0.16 m/s, a CMG and certificate at the rate λ = 0.1 instead of 0.5, alone and with the
-penalty. The table adds each run's certificate on the test bank's visited states
+penalty; last, the penalty on 64 states a step instead of 256, for its cost (the ≤ 2× target).
+The table adds each run's certificate on the test bank's visited states
 (``benchmarks/contraction.py``'s), as an outcome: the choice is made on validation MAUC alone."""
 
 STRUCTURE: dict[str, tuple[str, dict[str, Any]]] = {

@@ -137,6 +137,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--methods", default=",".join(METHODS))
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument(
+        "--together",
+        type=int,
+        default=None,
+        help="seeds trained in one process (default: as `cac sweep` chooses); fewer finish "
+        "sooner, so less is lost when a session ends",
+    )
     parser.add_argument("--out", default="benchmarks/runs/contraction")
     parser.add_argument("--results", default="benchmarks/results")
     parser.add_argument("--report-only", action="store_true", help="tabulate finished runs only")
@@ -147,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         check_existing(jobs)  # never tabulate a run of another config than the one asked for
         results = [finished_record(j) for j in jobs]
     else:
-        results = run_sweep(jobs, root, workers=args.workers)
+        results = run_sweep(jobs, root, workers=args.workers, together=args.together)
     rows = summarise(results, root)
     lines = table(rows)
     given = sys.argv[1:] if argv is None else argv

@@ -231,6 +231,30 @@ def test_report_keeps_presets_and_budgets_apart(tmp_path):
     assert set(zip(curves["preset"], curves["total_steps"], strict=True)) == set(rows)
 
 
+def test_report_counts_a_run_without_its_step_table_in_table1_only(tmp_path):
+    """A run kept without test/steps.csv (as the benchmark runs in git are) is in Table 1 and
+    left out of the figures, named; with no steps at all the figures are not drawn."""
+    runs = tmp_path / "runs"
+    for seed, value in enumerate([1.0, 3.0]):
+        _fake_run(runs, "ppo", "car", seed, value, 0.05)
+    stepless = next(runs.glob("*-1"))
+    (stepless / "test" / "steps.csv").unlink()
+    built = build_report(runs, tmp_path / "report")
+    assert (
+        "| ppo | car | quick | 1,000 | 2 | 2.00 ±"
+        in (tmp_path / "report" / "table1.md").read_text()
+    )
+    assert built["left_out_of_figures"] == [str(stepless)]
+    curves = pd.read_csv(tmp_path / "report" / "figure2_curves.csv")
+    assert set(curves["seed"]) == {0}
+    readme = (tmp_path / "report" / "README.md").read_text()
+    assert "1 of them lack `test/steps.csv`" in readme and "100 references × 10" in readme
+    (next(runs.glob("*-0")) / "test" / "steps.csv").unlink()
+    built = build_report(runs, tmp_path / "bare")
+    assert len(built["left_out_of_figures"]) == 2
+    assert not (tmp_path / "bare" / "figure2_tracking_error.png").exists()
+
+
 def test_report_refuses_a_run_counted_twice(tmp_path, capsys):
     runs = tmp_path / "runs"
     _fake_run(runs, "ppo", "car", 0, 1.0, 0.05)

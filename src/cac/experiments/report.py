@@ -317,7 +317,7 @@ def build_report(root: str | Path, out: str | Path) -> dict[str, Any]:
     import torch
 
     import cac
-    from cac.eval.banks import bank_seed
+    from cac.eval.banks import BANKS, bank_seed
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -329,18 +329,29 @@ def build_report(root: str | Path, out: str | Path) -> dict[str, Any]:
     markdown = table_markdown(table)
     write_text(out / "table1.md", markdown)
     write_text(out / "table1.tex", table_latex(table))
-    curves = error_curves(runs)
+    # A run kept without its per-step table (a benchmark's runs in git keep only episodes.csv)
+    # still counts in Table 1; the figures need the steps.
+    drawn = [r for r in runs if (r.paths.evaluation("test") / "steps.csv").is_file()]
+    curves = error_curves(drawn)
     atomic_write(out / "figure2_curves.csv", lambda p: curves.to_csv(p, index=False))
-    figures = [*figure2(curves, out), *figure6(runs, out)]
+    figures = [*figure2(curves, out), *figure6(drawn, out)] if drawn else []
     systems = _ordered({r.system for r in runs}, SYSTEM_ORDER)
+    shape = BANKS["test"]
+    undrawn = len(runs) - len(drawn)
     lines = [
         "# Table 1 and Figures 2 and 6",
         "",
         f"Built from {len(runs)} finished runs under `{root}`"
         + (f" ({len(unfinished)} unfinished, left out)" if unfinished else "")
-        + ".",
+        + "."
+        + (
+            f" {undrawn} of them lack `test/steps.csv` and are left out of the figures only."
+            if undrawn
+            else ""
+        ),
         "",
-        "MAUC on each system's fixed test bank (10 references × 10 initial errors, bank seeds "
+        f"MAUC on each system's fixed test bank ({shape.references} references × "
+        f"{shape.errors} initial errors, bank seeds "
         + ", ".join(f"{s}: {bank_seed(s, 'test')}" for s in systems)
         + "), deterministic actions; the policy of each run chosen on its validation bank. "
         "Mean ± 1.96·s/√n over seeds (n = seeds), then the interquartile mean with a "
@@ -356,15 +367,19 @@ def build_report(root: str | Path, out: str | Path) -> dict[str, Any]:
         f"Versions: cac {cac.__version__}, torch {torch.__version__}, "
         f"python {platform.python_version()}, {platform.platform()}.",
         "",
-        "![Figure 2](figure2_tracking_error.png)",
-        "",
-        "![Figure 6](figure6_trajectories.png)",
-        "",
     ]
+    if drawn:
+        lines += [
+            "![Figure 2](figure2_tracking_error.png)",
+            "",
+            "![Figure 6](figure6_trajectories.png)",
+            "",
+        ]
     write_text(out / "README.md", "\n".join(lines))
     return {
         "runs": len(runs),
         "unfinished": [str(u) for u in unfinished],
+        "left_out_of_figures": sorted({str(r.path) for r in runs} - {str(r.path) for r in drawn}),
         "files": sorted(
             str(p)
             for p in [

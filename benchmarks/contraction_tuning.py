@@ -56,9 +56,14 @@ SHARED: dict[str, Any] = {}
 """Stage 2's PPO update beyond the preset's. Empty: stage 1 chose ``ppo.lr_actor = 2e-3``,
 which the quick preset now holds."""
 
-BEFORE_CERTIFICATE = {"cac.actor_certificate": 0.0, "cac.ccm.lam": 0.5}
+BEFORE_CERTIFICATE = {
+    "cac.actor_certificate": 0.0,
+    "cac.actor_certificate_states": 256,
+    "cac.ccm.lam": 0.5,
+}
 """CAC's actor loss and rate before the certificate study chose the quick preset's (the penalty
-off, λ = 0.5 on every system): the studies that ran before it are pinned to them."""
+off, on 256 states where a configuration turns it on; λ = 0.5 on every system): the studies
+that ran before it are pinned to them."""
 
 SQUARED = {"cac.reward_form": "squared"}
 DISTANCE = {"cac.reward_form": "distance"}

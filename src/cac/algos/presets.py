@@ -24,7 +24,9 @@ it on the transitions its dynamics model is fitted to.
   systems were not tuned; they take it too.
 - In ``quick``, CAC's certificate (``certificate_tuning.md``, validation bank, 3 seeds): the
   Car trains its actor with the certificate penalty at weight 0.1 (validation MAUC 0.978
-  against 1.004 without; C_M ≺ 0 on 98% of visited validation states against 84%). The
+  against 1.004 without; C_M ≺ 0 on 98% of visited validation states against 84%), on 64
+  states a step: 0.978 ± 0.013 and 98%, as with 256 (0.978 ± 0.012, 98%), at half the
+  penalty's cost; a tie broken by cost, after the whole table (test columns too) was seen. The
   TurtleBot, whose references move at 0.06–0.16 m/s, asks for the rate λ = 0.1 instead of 0.5.
   At λ = 0.5 no gain can certify with the metric its CMG learns (0% of visited states). Its
   configurations tie on validation MAUC (all within the best's CI), and λ = 0.1 is the one whose
@@ -86,7 +88,9 @@ def _overrides(name: str, system: str) -> dict[str, Any]:
         }
     if name == "quick":
         certificate: dict[str, Any] = (
-            {"cac.ccm.lam": 0.1} if system == "turtlebot" else {"cac.actor_certificate": 0.1}
+            {"cac.ccm.lam": 0.1}
+            if system == "turtlebot"
+            else {"cac.actor_certificate": 0.1, "cac.actor_certificate_states": 64}
         )
         return {
             **certificate,

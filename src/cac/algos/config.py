@@ -84,7 +84,8 @@ class CACConfig:
     the current policy's u and K = ∂u/∂x (m̄ = mean tr M / n, so the penalty is scale-free).
     0: none, the paper's actor loss."""
     actor_certificate_states: int = 256
-    """States, drawn anew for every PPO update, the actor's certificate penalty is taken on."""
+    """States, drawn anew for every PPO update, the actor's certificate penalty is taken on
+    (64 in ``quick``: as good as 256 on the Car's validation bank at half the cost)."""
     actor_certificate_metric: str = "cmg"
     """The metric of the actor's certificate penalty: ``cmg`` (the learned M) or ``identity``
     (M = I, Ṁ = 0: contraction of the closed loop in the Euclidean metric; the ablation that

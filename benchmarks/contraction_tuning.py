@@ -6,6 +6,7 @@ fixed-metric control (SPEC §13.1–§13.2).
     python benchmarks/contraction_tuning.py --study geometry  # the quick preset's batch shape
     python benchmarks/contraction_tuning.py --study certificate --seeds 3  # item 4's remedies
     python benchmarks/contraction_tuning.py --study structure --systems car --seeds 3  # item 3
+    python benchmarks/contraction_tuning.py --study baselines --seeds 3  # PPO's, fixed metric's
 
 Every method gets the same number of configurations, each trained with the ``quick`` preset
 and the same seeds through one resumable sweep (``benchmarks/runs/tuning-STUDY/CONFIG/``):
@@ -135,8 +136,33 @@ STRUCTURE: dict[str, tuple[str, dict[str, Any]]] = {
 coordinate-aligned B: Car, PVTOL, NeuralLander) against the free W, both at CAC's defaults
 before the certificate study."""
 
+_BASELINE_KNOBS: dict[str, dict[str, Any]] = {
+    "ent0": {"ppo.entropy_coef": 0.0},
+    "clip0.1": {"ppo.clip": 0.1},
+    "clip0.3": {"ppo.clip": 0.3},
+    "gae0.9": {"ppo.gae_lambda": 0.9},
+    "std0.1": {"ppo.init_std": 0.1},
+    "epochs20": {"ppo.epochs": 20},
+    "gamma0.995": {"ppo.gamma": 0.995},
+}
+BASELINES: dict[str, tuple[str, dict[str, Any]]] = {
+    **{f"ppo-{name}": ("ppo", knob) for name, knob in _BASELINE_KNOBS.items()},
+    "fixed-s1": ("cac-fixed-metric", {"cac.metric_scale": 1.0}),
+    "fixed-s25": ("cac-fixed-metric", {"cac.metric_scale": 25.0}),
+    **{
+        f"fixed-{name}": ("cac-fixed-metric", knob)
+        for name, knob in list(_BASELINE_KNOBS.items())[:5]
+    },
+}
+"""The baselines' answer to the certificate study's 7 CAC configurations: 7 for PPO and 7 for
+the fixed metric, each one change from today's ``quick`` preset (whose own scores are the
+10-seed table's). PPO's: the entropy bonus off, the clip range, GAE's λ, the initial policy std,
+twice the epochs, a longer horizon. The fixed metric's: its scale s (the one knob it has of its
+own) at 1 and 25, and the first five of PPO's."""
+
 STUDIES = {
     "lr": LEARNING_RATE,
+    "baselines": BASELINES,
     "contraction": CONFIGS,
     "geometry": GEOMETRY,
     "certificate": CERTIFICATE,

@@ -134,7 +134,7 @@ def test_train_and_eval_commands(tmp_path, capsys):
     argv = ["train", "--system", "turtlebot", "--algo", "ppo", "--preset", "smoke"]
     assert main([*argv, "--out", str(out), "--set", "ppo.epochs=1", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
-    assert {"mauc_mean", "mauc_ci95", "inference_ms", "env_steps"} <= set(summary)
+    assert {"mauc_mean", "mauc_ci95", "inference_ms", "env_steps", "cpu"} <= set(summary)
     assert main(["eval", str(out), "--json"]) == 0
     evaluated = json.loads(capsys.readouterr().out)
     assert evaluated["mauc_mean"] == summary["mauc_mean"]

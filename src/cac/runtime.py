@@ -20,6 +20,22 @@ def num_threads(count: int = 1) -> Iterator[None]:
         torch.set_num_threads(previous)
 
 
+def cpu_description() -> str:
+    """The CPU's model and the vector instructions torch's kernels use, e.g. ``AMD EPYC
+    (AVX2)``. Runs reproduce bit for bit on one kind of CPU; on another the kernels' rounding
+    differs and a run of the same seed drifts to other numbers."""
+    import platform
+
+    model = platform.processor() or platform.machine()
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.is_file():
+        for line in cpuinfo.read_text(errors="replace").splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    return f"{model} ({torch.backends.cpu.get_cpu_capability()})"
+
+
 def machine_info(command: str) -> dict[str, object]:
     """Where and how a benchmark ran: platform, cores, versions, date and the command."""
     import os
@@ -31,6 +47,7 @@ def machine_info(command: str) -> dict[str, object]:
     return {
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
+        "cpu": cpu_description(),
         "cpus": os.cpu_count(),
         "torch threads": torch.get_num_threads(),
         "torch": torch.__version__,

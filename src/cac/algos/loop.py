@@ -40,7 +40,7 @@ from cac.models.policy import PolicyController
 from cac.rl.ppo import collect, split
 from cac.rl.storage import Rollout, RolloutBuffer
 from cac.rundir import RunLock, RunPaths, is_own_file, read_json
-from cac.runtime import num_threads
+from cac.runtime import cpu_description, num_threads
 from cac.sim.seeds import SeedEnvs
 from cac.sim.tracking import NonFiniteAction, TrackingEnv
 from cac.systems import make_system
@@ -384,6 +384,7 @@ class Trainer:
             best_iteration=self.state.best_iteration,
             validation_mauc=self.state.best_mauc,
             best_certified=self.state.best_certified,
+            cpu=cpu_description(),
             **self.algorithm.summary(),
         )
         write_json(self.run.summary, summary)

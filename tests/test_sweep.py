@@ -255,6 +255,16 @@ def test_report_counts_a_run_without_its_step_table_in_table1_only(tmp_path):
     assert not (tmp_path / "bare" / "figure2_tracking_error.png").exists()
 
 
+def test_report_skips_runs_a_sweep_set_aside(tmp_path):
+    """check_existing moves a stale run to DIR.replaced-K; the report does not count it."""
+    runs = tmp_path / "runs"
+    _fake_run(runs, "ppo", "car", 0, 1.0, 0.05)
+    _fake_run(runs, "ppo", "car", 0, 9.0, 0.05, name="car-ppo-0.replaced-1")
+    found, unfinished = find_runs(runs)
+    assert [r.path.name for r in found] == ["car-ppo-0"] and not unfinished
+    assert table1(found).loc[0, "mauc_mean"] == 1.0
+
+
 def test_report_refuses_a_run_counted_twice(tmp_path, capsys):
     runs = tmp_path / "runs"
     _fake_run(runs, "ppo", "car", 0, 1.0, 0.05)

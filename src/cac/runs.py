@@ -7,6 +7,7 @@ named in :mod:`cac.rundir`.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -149,12 +150,21 @@ class RunRecord:
         return self.config.total_steps
 
 
+SET_ASIDE = re.compile(r"\.replaced-\d+$")
+"""The name of a run directory a sweep moved aside (``DIR.replaced-K``)."""
+
+
 def find_runs(root: str | Path) -> tuple[list[RunRecord], list[Path]]:
-    """Finished runs under ``root`` and the run directories that have not finished."""
+    """Finished runs under ``root`` and the run directories that have not finished.
+
+    Runs a sweep set aside for another config (``DIR.replaced-K``, :func:`check_existing
+    <cac.experiments.sweep.check_existing>`) are not the sweep's and are skipped."""
     runs, unfinished = [], []
-    for config_path in sorted(Path(root).rglob("config.json")):
+    root = Path(root)
+    for config_path in sorted(root.rglob("config.json")):
         path = config_path.parent
-        if path.name == "dynamics":
+        inside = path.relative_to(root).parts
+        if path.name == "dynamics" or any(SET_ASIDE.search(part) for part in inside):
             continue
         run = RunPaths.of(path)
         if not run.summary.is_file():

@@ -431,7 +431,9 @@ def test_attainable_fraction_is_where_a_high_gain_certifies(W0, attainable):
 
 def test_cmg_warm_up_finds_a_ccm_of_a_linear_closed_loop():
     """ẋ = Ax + Bu with u = −K(x − x*): A − BK is Hurwitz with rate 0.6 > λ = 0.5, so a constant
-    CCM exists; gradient steps on Eq. (9) find one (C_M ≺ 0 on held-out states)."""
+    CCM exists; gradient steps on Eq. (9), stopped as CAC's warm-up stops (the CCM terms at a
+    target, here 1e-3), find one (C_M ≺ 0 on held-out states). Without the stop the steps go on
+    moving W after the terms vanish, and where they end depends on the CPU's rounding."""
     system = Linear()
     K0 = torch.tensor([[1.5, 0.7]])
 
@@ -452,9 +454,13 @@ def test_cmg_warm_up_finds_a_ccm_of_a_linear_closed_loop():
         x, x_ref, u_ref = batch(256)
         loop = closed_loop(system, x, x_ref, u_ref, policy).detached()
         loss = ccm_loss(cmg.W, loop, x, x - x_ref, config, generator=generator)
+        if float(sum(v for k, v in loss.parts.items() if k != "entropy")) <= 1e-3:
+            break
         optimiser.zero_grad()
         loss.total.backward()
         optimiser.step()
+    else:
+        pytest.fail("the CCM terms did not reach 1e-3 in 300 steps")
     x, x_ref, u_ref = batch(2048)
     loop = closed_loop(system, x, x_ref, u_ref, policy).detached()
     with torch.no_grad():

@@ -1,5 +1,6 @@
-"""Issue 12's headline table: CAC against PPO, the fixed-metric control and CAC without the CMG
-entropy, 10 seeds per system, `quick` preset, on the test bank.
+"""Issue 12's headline table: CAC against PPO, the fixed-metric control, CAC without the CMG
+entropy and CAC with M = I in its certificate penalty, 10 seeds per system, `quick` preset, on
+the test bank.
 
     python benchmarks/contraction.py --systems car,pvtol,neurallander,quadrotor,turtlebot \\
         --seeds 10 --workers 2 [--report-only]
@@ -32,8 +33,29 @@ from cac.io import write_json
 from cac.rundir import RunPaths
 from cac.runtime import machine_info, write_report
 
-METHODS = ("cac", "ppo", "cac-fixed-metric", "cac-no-entropy")
+METHODS = ("cac", "ppo", "cac-fixed-metric", "cac-no-entropy", "cac-identity-penalty")
 STATES = 1024
+
+
+def applies(system: str, method: str) -> bool:
+    """Whether ``method`` is a distinct method on ``system`` in ``quick``: the identity-penalty
+    ablation needs a preset with a certificate penalty (the others always apply)."""
+    if method != "cac-identity-penalty":
+        return True
+    from cac.algos.presets import preset_config
+
+    return preset_config("cac", system, "quick", 0).cac.actor_certificate > 0
+
+
+def jobs_of(systems: list[str], methods: list[str], seeds: int, root: Path) -> list[Job]:
+    """Every job of the table: each system with the methods that apply to it."""
+    return [
+        job
+        for system in systems
+        for method in methods
+        if applies(system, method)
+        for job in plan([system], [method], range(seeds), "quick", root)
+    ]
 
 
 def certificate(job: Job, root: Path) -> dict[str, Any] | None:
@@ -149,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--report-only", action="store_true", help="tabulate finished runs only")
     args = parser.parse_args(argv)
     root = Path(args.out)
-    jobs = plan(args.systems.split(","), args.methods.split(","), range(args.seeds), "quick", root)
+    jobs = jobs_of(args.systems.split(","), args.methods.split(","), args.seeds, root)
     if args.report_only:
         check_existing(jobs)  # never tabulate a run of another config than the one asked for
         results = [finished_record(j) for j in jobs]
@@ -162,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     write_report(
         Path(args.results),
         "contraction",
-        "Issue 12: CAC, PPO, fixed metric and no entropy over 10 seeds",
+        "Issue 12: CAC, PPO, fixed metric and the ablations over 10 seeds",
         lines,
         machine_info(command),
         rows,

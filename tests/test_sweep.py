@@ -9,6 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from cac.algos.methods import method_of
 from cac.cli import main
 from cac.experiments.report import (
     bootstrap_ci,
@@ -143,6 +144,17 @@ def test_plan_rejects_unknown_names(tmp_path):
     jobs = plan(["car"], ["cac-no-entropy"], range(3), "quick", tmp_path)
     assert [j.seed for j in jobs] == [0, 1, 2]
     assert jobs[0].out.endswith("runs/car/cac-no-entropy/seed0")
+
+
+def test_identity_penalty_method_needs_a_preset_with_a_penalty(tmp_path):
+    """The Car's quick preset has a certificate penalty, so its M = I ablation is a method
+    (named back from its config); the TurtleBot's has none, and the method is refused."""
+    (job,) = plan(["car"], ["cac-identity-penalty"], range(1), "quick", tmp_path)
+    config = job.config()
+    assert config.cac.actor_certificate > 0 and config.cac.actor_certificate_metric == "identity"
+    assert method_of(config) == "cac-identity-penalty"
+    with pytest.raises(ValueError, match="'identity' changes nothing without a penalty"):
+        plan(["turtlebot"], ["cac-identity-penalty"], range(1), "quick", tmp_path)
 
 
 def _fake_run(

@@ -154,6 +154,14 @@ SET_ASIDE = re.compile(r"\.replaced-\d+$")
 """The name of a run directory a sweep moved aside (``DIR.replaced-K``)."""
 
 
+def set_aside_path(path: str | Path) -> Path:
+    """Where to move the run directory ``path`` aside: the first free ``DIR.replaced-K``."""
+    k = 1
+    while Path(f"{path}.replaced-{k}").exists():
+        k += 1
+    return Path(f"{path}.replaced-{k}")
+
+
 def find_runs(root: str | Path) -> tuple[list[RunRecord], list[Path]]:
     """Finished runs under ``root`` and the run directories that have not finished.
 

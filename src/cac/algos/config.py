@@ -114,6 +114,11 @@ class CACConfig:
                 raise ValueError(
                     f"cac.{name} must be one of {', '.join(choices)}, got {getattr(self, name)!r}"
                 )
+        if self.actor_certificate_metric == "identity" and self.actor_certificate == 0:
+            raise ValueError(
+                "cac.actor_certificate_metric = 'identity' changes nothing without a penalty: "
+                "set cac.actor_certificate > 0 (this system's preset has none)"
+            )
         if not self.metric_scale > 0:
             raise ValueError(f"cac.metric_scale must be positive, got {self.metric_scale}")
         if self.cmg_warmup_steps < 0:

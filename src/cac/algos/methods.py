@@ -1,7 +1,10 @@
 """Named methods: an algorithm plus config overrides (what sweeps and reports call a method).
 
 ``cac-no-entropy`` is the paper's ablation, CAC without the CMG entropy term;
-``cac-fixed-metric`` (SPEC §13.2) has CAC's reward with a constant metric and no CMG.
+``cac-fixed-metric`` (SPEC §13.2) has CAC's reward with a constant metric and no CMG;
+``cac-identity-penalty`` is CAC whose actor's certificate penalty uses M = I instead of the
+learned metric (the ablation that removes the metric from the penalty; only for a preset with a
+penalty, ``cac.actor_certificate > 0``).
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
     "cac": ("cac", {}),
     "cac-no-entropy": ("cac", {"cac.cmg_entropy": False}),
     "cac-fixed-metric": ("cac-fixed-metric", {}),
+    "cac-identity-penalty": ("cac", {"cac.actor_certificate_metric": "identity"}),
     "ppo": ("ppo", {}),
     "c3m": ("c3m", {}),
     "lqr": ("lqr", {}),

@@ -25,10 +25,19 @@ from cac.eval.metrics import mean_ci95
 from cac.io import atomic_write, write_text
 from cac.runs import RunRecord, find_runs, refuse_duplicates
 
-METHOD_ORDER = ("cac", "cac-no-entropy", "cac-fixed-metric", "c3m", "ppo", "sd-lqr", "lqr")
+METHOD_ORDER = (
+    "cac",
+    "cac-no-entropy",
+    "cac-identity-penalty",
+    "cac-fixed-metric",
+    "c3m",
+    "ppo",
+    "sd-lqr",
+    "lqr",
+)
 SYSTEM_ORDER = ("car", "pvtol", "neurallander", "quadrotor", "turtlebot")
-COLOURS = dict(zip(METHOD_ORDER, ("C0", "C0", "C1", "C2", "C3", "C4", "C5"), strict=True))
-"""One colour per method in every panel (the ablation shares CAC's, dashed)."""
+COLOURS = dict(zip(METHOD_ORDER, ("C0", "C0", "C6", "C1", "C2", "C3", "C4", "C5"), strict=True))
+"""One colour per method in every panel (the no-entropy ablation shares CAC's, dashed)."""
 
 ROW = ("method", "system", "preset", "total_steps")
 """What one table row holds fixed; it pools the seeds of its runs and nothing else."""

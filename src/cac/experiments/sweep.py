@@ -33,6 +33,7 @@ from cac.algos.config import TrainConfig
 from cac.algos.methods import METHODS
 from cac.io import write_json
 from cac.rundir import RunLock, RunPaths
+from cac.runs import set_aside_path
 
 BACKENDS = ("local", "ray")
 REPORT_SECONDS = 0.5
@@ -124,10 +125,7 @@ def check_existing(jobs: Sequence[Job], force: bool = False) -> list[str]:
         )
     moved = []
     for job, _ in stale:
-        k = 1
-        while Path(f"{job.out}.replaced-{k}").exists():
-            k += 1
-        target = f"{job.out}.replaced-{k}"
+        target = str(set_aside_path(job.out))
         os.replace(job.out, target)
         moved.append(target)
     return moved

@@ -7,6 +7,7 @@ fixed-metric control (SPEC §13.1–§13.2).
     python benchmarks/contraction_tuning.py --study certificate --seeds 3  # item 4's remedies
     python benchmarks/contraction_tuning.py --study structure --systems car --seeds 3  # item 3
     python benchmarks/contraction_tuning.py --study baselines --seeds 3  # PPO's, fixed metric's
+    python benchmarks/contraction_tuning.py --study condition --systems turtlebot --seeds 3
 
 Every method gets the same number of configurations, each trained with the ``quick`` preset
 and the same seeds through one resumable sweep (``benchmarks/runs/tuning-STUDY/CONFIG/``):
@@ -160,15 +161,31 @@ the fixed metric, each one change from today's ``quick`` preset (whose own score
 twice the epochs, a longer horizon. The fixed metric's: its scale s (the one knob it has of its
 own) at 1 and 25, and the first five of PPO's."""
 
+CONDITION: dict[str, tuple[str, dict[str, Any]]] = {
+    "cac": ("cac", {}),
+    "cac-wub1": ("cac", {"cac.ccm.w_ub": 1.0}),
+    "cac-wub0.5": ("cac", {"cac.ccm.w_ub": 0.5}),
+}
+"""The metric's condition number, for the TurtleBot (run with ``--systems turtlebot``). Its
+learned M, trace-normalised in the reward, weighs the heading ~10× less than the position
+(diagonal ~7, ~7, ~0.7 on visited validation states; condition number ~25), and its policies
+track the position better than the fixed metric's but the heading twice as badly, which the
+Euclidean MAUC counts in full. W's bounds w_lb·I ≼ W ≼ w_ub·I bound M's condition number by
+w_ub / w_lb (w_lb = 0.1; the preset's w_ub = 10 allows 100), which also enters the CCM bound on
+the Euclidean tracking error (√(w_ub / w_lb) times the metric's). Today's ``quick`` (its runs
+are the 10-seed table's seeds, copied in) against w_ub = 1 and 0.5 (condition number at most 10
+and 5)."""
+
 STUDIES = {
     "lr": LEARNING_RATE,
+    "condition": CONDITION,
     "baselines": BASELINES,
     "contraction": CONFIGS,
     "geometry": GEOMETRY,
     "certificate": CERTIFICATE,
     "structure": STRUCTURE,
 }
-WITH_CERTIFICATES = ("certificate", "structure")
+WITH_CERTIFICATES = ("certificate", "structure", "condition")
 """Studies of the certificate itself: their tables add each run's test-bank certificate."""
 
 

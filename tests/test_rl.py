@@ -166,3 +166,34 @@ def test_environment_state_round_trip_continues_identically():
     torch.testing.assert_close(a.reward, b.reward)
     with pytest.raises(ValueError, match="saved environment"):
         TrackingEnv(car, 3).load_state_dict(saved)
+
+
+def test_environment_state_saves_its_reference_pool_as_the_draw():
+    """A sampled pool is saved as its generator state, not as ~5 MB of tensors, and drawn again
+    on loading; a state with the tensors (a given pool, an older checkpoint) still loads."""
+    car = make_system("car")
+    env = TrackingEnv(car, 4)
+    env.reset(3)
+    for _ in range(120):
+        env.step(torch.zeros(4, 2))
+    saved = env.state_dict()
+    assert set(saved["bank"]) == {"draw", "size", "sums"}
+    copy = TrackingEnv(car, 4)
+    copy.load_state_dict(saved)
+    assert copy.bank is not None and env.bank is not None
+    assert torch.equal(copy.bank.x, env.bank.x) and torch.equal(copy.bank.u, env.bank.u)
+    assert copy.state_dict()["bank"]["draw"].equal(saved["bank"]["draw"])  # saved again alike
+    whole = dict(saved, bank={"x": env.bank.x, "u": env.bank.u, "length": env.bank.length})
+    older = TrackingEnv(car, 4)
+    older.load_state_dict(whole)
+    for _ in range(200):
+        a, b, c = (e.step(torch.full((4, 2), 0.1)) for e in (env, copy, older))
+    torch.testing.assert_close(a.obs.x, b.obs.x, rtol=0, atol=0)
+    torch.testing.assert_close(a.obs.x, c.obs.x, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="drew a pool of 1024 references, this one draws 8"):
+        TrackingEnv(car, 4, reference_pool=8).load_state_dict(saved)
+    with pytest.raises(ValueError, match="this one was given its own"):
+        TrackingEnv(car, 4, references=env.bank).load_state_dict(saved)
+    altered = dict(saved, bank=dict(saved["bank"], sums=saved["bank"]["sums"] + 1e-9))
+    with pytest.warns(UserWarning, match="differs from the saved run's"):
+        TrackingEnv(car, 4).load_state_dict(altered)

@@ -8,6 +8,7 @@ reached its bound → clip to X → error and reward of the new state against x*
 
 from __future__ import annotations
 
+import warnings
 from typing import NamedTuple, cast
 
 import torch
@@ -152,6 +153,18 @@ class _Starts(NamedTuple):
     length: Tensor
 
 
+def _generator_at(state: Tensor) -> torch.Generator:
+    """A generator in the saved ``state``."""
+    generator = torch.Generator()
+    generator.set_state(state)
+    return generator
+
+
+def _fingerprint(bank: ReferenceBank) -> Tensor:
+    """Float64 sums of a reference pool's x* and u*: (2,), to recognise it when drawn again."""
+    return torch.stack([bank.x.double().sum(), bank.u.double().sum()])
+
+
 class TrackingEnv:
     """N tracking environments of one system, stepped as one tensor.
 
@@ -188,6 +201,7 @@ class TrackingEnv:
         self._pool_size = reference_pool
         self.generator = torch.Generator()
         self.bank: ReferenceBank | None = references
+        self._bank_draw: Tensor | None = None
         self.state: SimState | None = None
         self._obs: Observation | None = None
         self._starts: _Starts | None = None
@@ -195,6 +209,8 @@ class TrackingEnv:
 
     def resample_references(self) -> None:
         """Draw a fresh reference pool from the environment's generator."""
+        # The generator's state before the draw is all a saved state needs to draw it again.
+        self._bank_draw = self.generator.get_state()
         self.bank = sample_references(self.system, self._pool_size, self.generator)
         self._starts = None
 
@@ -252,14 +268,26 @@ class TrackingEnv:
         return self._begin(self._episode_starts(ref, x_err))
 
     def state_dict(self) -> dict[str, object]:
-        """Everything needed to continue exactly where the environment is (for resuming runs)."""
+        """Everything needed to continue exactly where the environment is (for resuming runs).
+
+        A sampled reference pool is saved as the generator state it was drawn from and a
+        fingerprint (its float64 sums), not as its tensors: the pool is ~90% of a checkpoint
+        otherwise (5 MB for the Car's 1 024 references). A given pool is saved whole."""
         if self.state is None:
             raise RuntimeError("call reset() before saving the environment")
         # A reset sets the bank and the observation together with the state.
         assert self.bank is not None and self._obs is not None
+        if self._bank_draw is not None:
+            bank: dict[str, object] = {
+                "draw": self._bank_draw,
+                "size": self.bank.size,
+                "sums": _fingerprint(self.bank),
+            }
+        else:
+            bank = {"x": self.bank.x, "u": self.bank.u, "length": self.bank.length}
         return {
             "generator": self.generator.get_state(),
-            "bank": {"x": self.bank.x, "u": self.bank.u, "length": self.bank.length},
+            "bank": bank,
             "state": list(self.state),
             "obs": list(self._obs),
             "starts": None if self._starts is None else list(self._starts),
@@ -275,8 +303,31 @@ class TrackingEnv:
                 f"saved environment has states {tuple(sim.x.shape)}, "
                 f"expected ({self.num_envs}, {self.system.n})"
             )
+        saved = cast(dict[str, Tensor], state["bank"])
+        draw = saved.get("draw")
+        if draw is not None:
+            if self._fixed_references is not None:
+                raise ValueError(
+                    "saved environment drew its references; this one was given its own"
+                )
+            if int(saved["size"]) != self._pool_size:
+                raise ValueError(
+                    f"saved environment drew a pool of {int(saved['size'])} references, "
+                    f"this one draws {self._pool_size}"
+                )
+            bank = sample_references(self.system, self._pool_size, _generator_at(draw))
+            if not torch.equal(_fingerprint(bank), saved["sums"]):
+                warnings.warn(
+                    "the reference pool drawn again to resume differs from the saved run's in "
+                    f"its last digits (sums {_fingerprint(bank).tolist()} against "
+                    f"{saved['sums'].tolist()}: another CPU or torch version?); the run goes on "
+                    "with the pool drawn here and will not match an uninterrupted run exactly",
+                    stacklevel=2,
+                )
+        else:  # a given pool, or a checkpoint written before pools were saved as their draw
+            bank = ReferenceBank(**saved)
         self.generator.set_state(cast(Tensor, state["generator"]))
-        self.bank = ReferenceBank(**cast(dict[str, Tensor], state["bank"]))
+        self.bank, self._bank_draw = bank, draw
         self.state, self._obs = sim, Observation(*cast(list[Tensor], state["obs"]))
         starts = cast(list[Tensor] | None, state["starts"])
         self._starts = None if starts is None else _Starts(*starts)

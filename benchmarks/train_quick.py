@@ -25,30 +25,8 @@ import numpy as np
 import pandas as pd
 
 from cac.eval.metrics import mean_ci95
+from cac.experiments.published import TABLE1
 from cac.runtime import machine_info, write_report
-
-PAPER = {
-    ("cac", "car"): 1.7,
-    ("cac", "pvtol"): 2.7,
-    ("cac", "neurallander"): 2.0,
-    ("cac", "quadrotor"): 7.1,
-    ("ppo", "car"): 2.2,
-    ("ppo", "pvtol"): 4.4,
-    ("ppo", "neurallander"): 2.5,
-    ("ppo", "quadrotor"): 14.0,
-    ("c3m", "car"): 2.3,
-    ("c3m", "pvtol"): 13.0,
-    ("c3m", "neurallander"): 2.2,
-    ("c3m", "quadrotor"): 7.7,
-    ("sd-lqr", "car"): 1.6,
-    ("sd-lqr", "pvtol"): 13.0,
-    ("sd-lqr", "neurallander"): 2.4,
-    ("sd-lqr", "quadrotor"): 7.5,
-    ("lqr", "car"): 1.5,
-    ("lqr", "pvtol"): 13.0,
-    ("lqr", "neurallander"): 2.7,
-    ("lqr", "quadrotor"): 7.2,
-}
 
 
 def run_job(system: str, algo: str, seed: int, runs: Path) -> dict[str, object]:
@@ -115,7 +93,7 @@ def main() -> None:
     rows = []
     for (system, algo), group in frame.groupby(["system", "algo"], sort=False):
         mean, half = mean_ci95(group["mauc_mean"].to_numpy())
-        paper = PAPER.get((algo, system))
+        paper = TABLE1.get((algo, system), (None,))[0]
         row = {
             "system": system,
             "algo": algo,
@@ -137,10 +115,11 @@ def main() -> None:
         )
     if "car" in systems and "cac" in algos:
         car_runs = [args.runs / f"car-cac-{seed}" for seed in range(args.seeds)]
-        times = [time_to(r, 1.7) for r in car_runs if (r / "summary.json").is_file()]
+        target = TABLE1[("cac", "car")][0]
+        times = [time_to(r, target) for r in car_runs if (r / "summary.json").is_file()]
         text = ", ".join("not reached" if t is None else f"{t:.0f} s" for t in times)
         reached = [t for t in times if t is not None]
-        lines += ["", f"CAC on the Car, wall-clock to validation MAUC ≤ 1.7 per seed: {text}"]
+        lines += ["", f"CAC on the Car, wall-clock to validation MAUC ≤ {target} per seed: {text}"]
         if reached:
             lines[-1] += f" (median {np.median(reached):.0f} s)"
         rows.append({"car_cac_seconds_to_1.7": times})

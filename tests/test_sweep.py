@@ -213,6 +213,10 @@ def test_report_numbers_equal_a_hand_computation(tmp_path):
     assert built["runs"] == 8
     md = (tmp_path / "report" / "table1.md").read_text()
     assert "| cac | car | quick | 1,000 | 4 | 4.00 ± 4" in md and "cac-no-entropy" in md
+    cac_row = next(line for line in md.splitlines() if line.startswith("| cac | car"))
+    assert cac_row.endswith("| 1.7 ± 0.24 |")  # the paper's Table 1 beside it
+    ablation_row = next(line for line in md.splitlines() if line.startswith("| cac-no-entropy"))
+    assert ablation_row.endswith("| – |")  # not in the paper's table
     curves = pd.read_csv(tmp_path / "report" / "figure2_curves.csv")
     assert set(curves["method"]) == {"cac", "cac-no-entropy"}
 

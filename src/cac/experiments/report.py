@@ -22,6 +22,7 @@ import pandas as pd
 
 from cac.algos.presets import PRESETS
 from cac.eval.metrics import mean_ci95
+from cac.experiments.published import published_cell
 from cac.io import atomic_write, write_text
 from cac.runs import RunRecord, find_runs, refuse_duplicates
 
@@ -147,13 +148,15 @@ def _iqm_cell(row: pd.Series) -> str:
 def table_markdown(table: pd.DataFrame) -> str:
     """Table 1 as Markdown: one line per row of :func:`table1`."""
     lines = [
-        "| method | system | preset | budget | seeds | MAUC | IQM [bootstrap 95% CI] | ms |",
-        "|---|---|---|---:|---:|---:|---:|---:|",
+        "| method | system | preset | budget | seeds | MAUC | IQM [bootstrap 95% CI] | ms "
+        "| paper's Table 1 |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for _, row in table.iterrows():
         lines.append(
             f"| {row['method']} | {row['system']} | {row['preset']} | {row['total_steps']:,} | "
-            f"{row['seeds']} | {_cell(row)} | {_iqm_cell(row)} | {row['inference_ms']:.3g} |"
+            f"{row['seeds']} | {_cell(row)} | {_iqm_cell(row)} | {row['inference_ms']:.3g} | "
+            f"{published_cell(row['method'], row['system'])} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -161,9 +164,9 @@ def table_markdown(table: pd.DataFrame) -> str:
 def table_latex(table: pd.DataFrame) -> str:
     """Table 1 as a LaTeX tabular: one line per row of :func:`table1`."""
     lines = [
-        r"\begin{tabular}{lllrrrrr}",
+        r"\begin{tabular}{lllrrrrrr}",
         r"\toprule",
-        r"method & system & preset & budget & seeds & MAUC & IQM [95\% CI] & ms \\",
+        r"method & system & preset & budget & seeds & MAUC & IQM [95\% CI] & ms & paper \\",
         r"\midrule",
     ]
     for _, row in table.iterrows():
@@ -176,6 +179,7 @@ def table_latex(table: pd.DataFrame) -> str:
             _cell(row, latex=True),
             _iqm_cell(row),
             f"{row['inference_ms']:.3g}",
+            published_cell(row["method"], row["system"]).replace("±", r"$\pm$").replace("–", "--"),
         ]
         lines.append(" & ".join(cells) + r" \\")
     lines += [r"\bottomrule", r"\end{tabular}"]
@@ -365,7 +369,8 @@ def build_report(root: str | Path, out: str | Path) -> dict[str, Any]:
         + "), deterministic actions; the policy of each run chosen on its validation bank. "
         "Mean ± 1.96·s/√n over seeds (n = seeds), then the interquartile mean with a "
         "percentile-bootstrap 95% interval. ms: median single-state inference time, one thread. "
-        "Budget: the run's `total_steps`.",
+        "Budget: the run's `total_steps`. The last column is the paper's Table 1 as published "
+        "(the authors' budgets, 15M–93M steps, and their own 10 × 10 episodes, not these banks).",
         "",
         markdown,
         pooling_markdown(table),

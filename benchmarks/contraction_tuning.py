@@ -165,6 +165,8 @@ CONDITION: dict[str, tuple[str, dict[str, Any]]] = {
     "cac": ("cac", {}),
     "cac-wub1": ("cac", {"cac.ccm.w_ub": 1.0}),
     "cac-wub0.5": ("cac", {"cac.ccm.w_ub": 0.5}),
+    "fixed": ("cac-fixed-metric", {}),
+    "fixed-cac-shape": ("cac-fixed-metric", {"cac.metric_weights": (7.08, 7.28, 0.64)}),
 }
 """The metric's condition number, for the TurtleBot (run with ``--systems turtlebot``). Its
 learned M, trace-normalised in the reward, weighs the heading ~10× less than the position
@@ -174,7 +176,10 @@ Euclidean MAUC counts in full. W's bounds w_lb·I ≼ W ≼ w_ub·I bound M's co
 w_ub / w_lb (w_lb = 0.1; the preset's w_ub = 10 allows 100), which also enters the CCM bound on
 the Euclidean tracking error (√(w_ub / w_lb) times the metric's). Today's ``quick`` (its runs
 are the 10-seed table's seeds, copied in) against w_ub = 1 and 0.5 (condition number at most 10
-and 5)."""
+and 5). Then the fixed metric (its runs are the 10-seed table's too) against a constant
+metric of the learned one's mean shape, diag(7.08, 7.28, 0.64) (``metric_shape_turtlebot.md``,
+the 10 CAC seeds, validation states): if that alone loses as CAC does, the loss is the metric's
+average anisotropy, not its variation over states or the contraction behind it."""
 
 STUDIES = {
     "lr": LEARNING_RATE,

@@ -199,6 +199,19 @@ def test_fixed_metric_method_has_cacs_reward_shape_and_no_cmg(tmp_path, capsys):
     reward = trainer.algorithm.reward()(torch.zeros(2, 4), error)
     torch.testing.assert_close(reward, 1 / (1 + torch.tensor([0.5, 6.0]).sqrt()))
     trainer.close()
+    # A constant diagonal, rescaled to trace n·s = 8: weights (1.5, 0.5, 1, 1) → diag(3, 1, 2, 2).
+    shaped = replace(config, {"cac.metric_weights": (1.5, 0.5, 1.0, 1.0)})
+    trainer = Trainer(shaped, tmp_path / "shaped", progress=False, log=lambda m: None)
+    reward = trainer.algorithm.reward()(torch.zeros(2, 4), error)
+    # δxᵀ diag(3, 1, 2, 2) δx: 3·0.25 = 0.75 and 3 + 1 + 2 = 6.
+    torch.testing.assert_close(reward, torch.tensor([1 / 1.75, 1 / 7.0]))
+    trainer.close()
+    wrong = replace(config, {"cac.metric_weights": (1.0, 1.0)})
+    with pytest.raises(ValueError, match="one weight per state coordinate of car"):
+        Trainer(wrong, tmp_path / "wrong", progress=False, log=lambda m: None)
+    assert not (tmp_path / "wrong" / "config.json").exists()  # refused before writing anything
+    with pytest.raises(ValueError, match="cac.metric_weights must be positive"):
+        replace(config, {"cac.metric_weights": (1.0, 0.0, 1.0, 1.0)})
 
 
 def _cac(tmp_path, name, **overrides):

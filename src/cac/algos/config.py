@@ -63,6 +63,10 @@ class CACConfig:
     metric_scale: float = 5.0
     """s: the metric of ``cac-fixed-metric`` is M = s·I, of trace n·s, the trace the reward's
     metric is normalised to with ``reward_metric = "normalised"`` (s = 5 was good on the Car)."""
+    metric_weights: tuple[float, ...] = ()
+    """``cac-fixed-metric`` only: the constant metric's diagonal, rescaled to trace n·s (one
+    positive weight per state coordinate); empty: s·I. With the mean diagonal of a learned M̄ it
+    is the learned metric's average shape held constant (``benchmarks/metric_shape.py``)."""
     reward_metric: str = "normalised"
     """The M of Eq. (10): ``raw`` (the CMG's M = W⁻¹, whose scale Eq. 3–5 leave free, so the
     bounds on W set it) or ``normalised`` (M̄ = M·n·s / tr M, SPEC §13.1)."""
@@ -121,6 +125,8 @@ class CACConfig:
             )
         if not self.metric_scale > 0:
             raise ValueError(f"cac.metric_scale must be positive, got {self.metric_scale}")
+        if not all(w > 0 for w in self.metric_weights):
+            raise ValueError(f"cac.metric_weights must be positive, got {self.metric_weights}")
         if self.cmg_warmup_steps < 0:
             raise ValueError(f"cac.cmg_warmup_steps must be >= 0, got {self.cmg_warmup_steps}")
 

@@ -239,9 +239,16 @@ def metric_inverse(W: Tensor) -> Tensor:
 def constant_metric(n: int, scale: float = 1.0) -> Callable[[Tensor], Tensor]:
     """The metric field x ↦ s·I: (N, n) → (N, n, n), the same at every state (the fixed-metric
     control's reward, the identity ablation of the certificate penalty)."""
+    return diagonal_metric(torch.full((n,), float(scale), dtype=torch.float64))
+
+
+def diagonal_metric(diagonal: Tensor) -> Callable[[Tensor], Tensor]:
+    """The metric field x ↦ diag(d): (N, n) → (N, n, n), the same at every state. d: (n,) > 0,
+    cast to x's dtype (keep it in float64 so that a float64 x sees it exactly)."""
+    n = diagonal.shape[0]
 
     def field(x: Tensor) -> Tensor:
-        return (scale * torch.eye(n, dtype=x.dtype, device=x.device)).expand(x.shape[0], n, n)
+        return torch.diag(diagonal.to(x)).expand(x.shape[0], n, n)
 
     return field
 

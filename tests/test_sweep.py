@@ -281,6 +281,22 @@ def test_report_skips_runs_a_sweep_set_aside(tmp_path):
     assert table1(found).loc[0, "mauc_mean"] == 1.0
 
 
+def test_report_pools_several_sweeps_and_refuses_one_given_twice(tmp_path, capsys):
+    """Sweeps run side by side (one writer per root) are reported together; naming one root
+    twice would count its runs twice and is refused."""
+    _fake_run(tmp_path / "a", "ppo", "car", 0, 1.0, 0.05)
+    _fake_run(tmp_path / "b", "ppo", "car", 1, 3.0, 0.05)
+    _fake_run(tmp_path / "b", "c3m", "car", 0, 5.0, 0.05)
+    out = tmp_path / "report"
+    assert main(["report", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 0
+    md = (out / "table1.md").read_text()
+    assert "| ppo | car | quick | 1,000 | 2 | 2.00 ±" in md and "| c3m | car |" in md
+    assert f"`{tmp_path / 'a'}`, `{tmp_path / 'b'}`" in (out / "README.md").read_text()
+    capsys.readouterr()
+    assert main(["report", str(tmp_path / "a"), str(tmp_path / "a"), "--out", str(out)]) == 2
+    assert "the same run directory given twice" in capsys.readouterr().err
+
+
 def test_report_refuses_a_run_counted_twice(tmp_path, capsys):
     runs = tmp_path / "runs"
     _fake_run(runs, "ppo", "car", 0, 1.0, 0.05)

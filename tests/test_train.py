@@ -210,7 +210,7 @@ def test_fixed_metric_method_has_cacs_reward_shape_and_no_cmg(tmp_path, capsys):
     with pytest.raises(ValueError, match="one weight per state coordinate of car"):
         Trainer(wrong, tmp_path / "wrong", progress=False, log=lambda m: None)
     assert not (tmp_path / "wrong" / "config.json").exists()  # refused before writing anything
-    with pytest.raises(ValueError, match="cac.metric_weights must be positive"):
+    with pytest.raises(ValueError, match=r"cac\.metric_weights must be positive"):
         replace(config, {"cac.metric_weights": (1.0, 0.0, 1.0, 1.0)})
 
 

@@ -766,7 +766,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_sim2real)
 
     p = sub.add_parser("report", help="Table 1 and Figures 2 and 6 from run directories")
-    p.add_argument("runs", help="a sweep directory (or any directory holding runs)")
+    p.add_argument(
+        "runs", nargs="+", help="sweep directories (or any directories holding runs), pooled"
+    )
     p.add_argument("--out", required=True, help="report directory")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_report)

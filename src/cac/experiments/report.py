@@ -13,7 +13,7 @@ and sim-to-real refuse them through the same :func:`cac.runs.refuse_duplicates`.
 from __future__ import annotations
 
 import platform
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -325,18 +325,25 @@ def pooling_markdown(table: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
-def build_report(root: str | Path, out: str | Path) -> dict[str, Any]:
-    """Write Table 1 (md, csv, tex), Figures 2 and 6 (png, pdf) and a README of the setup."""
+def build_report(root: str | Path | Sequence[str | Path], out: str | Path) -> dict[str, Any]:
+    """Write Table 1 (md, csv, tex), Figures 2 and 6 (png, pdf) and a README of the setup,
+    from the runs under ``root`` (a directory, or several: e.g. sweeps run side by side)."""
     import torch
 
     import cac
     from cac.eval.banks import BANKS, bank_seed
 
+    roots = [root] if isinstance(root, str | Path) else list(root)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    runs, unfinished = find_runs(root)
+    runs, unfinished = [], []
+    for directory in roots:
+        found, left = find_runs(directory)
+        runs += found
+        unfinished += left
+    where = ", ".join(f"`{d}`" for d in roots)
     if not runs:
-        raise ValueError(f"no finished runs (summary.json) under {root}")
+        raise ValueError(f"no finished runs (summary.json) under {where.replace('`', '')}")
+    out.mkdir(parents=True, exist_ok=True)
     table = table1(runs)
     atomic_write(out / "table1.csv", lambda p: table.to_csv(p, index=False))
     markdown = table_markdown(table)
@@ -354,7 +361,7 @@ def build_report(root: str | Path, out: str | Path) -> dict[str, Any]:
     lines = [
         "# Table 1 and Figures 2 and 6",
         "",
-        f"Built from {len(runs)} finished runs under `{root}`"
+        f"Built from {len(runs)} finished runs under {where}"
         + (f" ({len(unfinished)} unfinished, left out)" if unfinished else "")
         + "."
         + (

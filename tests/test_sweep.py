@@ -206,6 +206,8 @@ def test_report_numbers_equal_a_hand_computation(tmp_path):
     assert row["mauc_iqm"] == pytest.approx(2.5)
     assert row["inference_ms"] == pytest.approx(0.065)
     assert table.loc["cac-no-entropy", "mauc_mean"] == pytest.approx(5.0)
+    assert (row["paper_mauc"], row["paper_ci95"]) == (1.7, 0.24)
+    assert pd.isna(table.loc["cac-no-entropy", "paper_mauc"])
     assert interquartile_mean(np.array([5.0])) == 5.0
     low, high = bootstrap_ci(np.array([1.0, 2.0, 3.0, 10.0]))
     assert 1.0 <= low <= 2.5 <= high <= 10.0

@@ -22,7 +22,7 @@ import pandas as pd
 
 from cac.algos.presets import PRESETS
 from cac.eval.metrics import mean_ci95
-from cac.experiments.published import published_cell
+from cac.experiments.published import TABLE1, published_cell
 from cac.io import atomic_write, write_text
 from cac.runs import RunRecord, find_runs, refuse_duplicates
 
@@ -130,6 +130,8 @@ def table1(runs: list[RunRecord]) -> pd.DataFrame:
                 "mauc_iqm_high": high,
                 "inference_ms": float(group["ms"].median()),
                 "env_steps": int(group["steps"].max()) if group["steps"].notna().any() else None,
+                "paper_mauc": TABLE1.get((method, system), (None, None))[0],
+                "paper_ci95": TABLE1.get((method, system), (None, None))[1],
             }
         )
     return pd.DataFrame(rows)

@@ -8,6 +8,7 @@ fixed-metric control (SPEC §13.1–§13.2).
     python benchmarks/contraction_tuning.py --study structure --systems car --seeds 3  # item 3
     python benchmarks/contraction_tuning.py --study baselines --seeds 3  # PPO's, fixed metric's
     python benchmarks/contraction_tuning.py --study condition --systems turtlebot --seeds 3
+    python benchmarks/contraction_tuning.py --study shape --systems car --seeds 3
 
 Every method gets the same number of configurations, each trained with the ``quick`` preset
 and the same seeds through one resumable sweep (``benchmarks/runs/tuning-STUDY/CONFIG/``):
@@ -181,8 +182,19 @@ metric of the learned one's mean shape, diag(7.08, 7.28, 0.64) (``metric_shape_t
 the 10 CAC seeds, validation states): if that alone loses as CAC does, the loss is the metric's
 average anisotropy, not its variation over states or the contraction behind it."""
 
+SHAPE: dict[str, tuple[str, dict[str, Any]]] = {
+    "fixed": ("cac-fixed-metric", {}),
+    "fixed-cac-shape": ("cac-fixed-metric", {"cac.metric_weights": (7.65, 7.73, 2.20, 2.41)}),
+}
+"""The condition study's last pair for the Car (run with ``--systems car``): the fixed metric
+(its runs are the 10-seed table's, copied in) against a constant metric of the learned one's
+mean shape, diag(7.65, 7.73, 2.20, 2.41) (``metric_shape_car.md``, the 10 CAC seeds,
+validation states). What it does not reach of CAC's score is the metric's variation over
+states and the certificate penalty, not its average weighting of the coordinates."""
+
 STUDIES = {
     "lr": LEARNING_RATE,
+    "shape": SHAPE,
     "condition": CONDITION,
     "baselines": BASELINES,
     "contraction": CONFIGS,

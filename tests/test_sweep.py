@@ -375,7 +375,7 @@ def test_used_config_keeps_the_scalars_and_the_named_sections():
     assert set(used["cac"]) == {"dynamics"} and used["lqr"] == data["lqr"]
     assert algorithm_class("cac").used_config(data)["cac"] == data["cac"]
     fixed = algorithm_class("cac-fixed-metric").used_config(data)["cac"]
-    assert fixed == {"metric_scale": 5.0, "reward_form": "squared"}
+    assert fixed == {"metric_scale": 5.0, "metric_weights": [], "reward_form": "squared"}
 
 
 def test_a_saved_config_that_predates_an_option_counts_it_at_its_default():

@@ -31,7 +31,10 @@ TABLE1: dict[tuple[str, str], tuple[float, float]] = {
 """(method, system) → (MAUC mean, 95% CI half-width) of the paper's Table 1."""
 
 
-def published_cell(method: str, system: str) -> str:
-    """The paper's figure for (method, system) as ``mean ± ci``, or ``–`` where it has none."""
+def published_cell(method: str, system: str, latex: bool = False) -> str:
+    """The paper's figure for (method, system) as ``mean ± ci``, or a dash where it has none."""
     found = TABLE1.get((method, system))
-    return "–" if found is None else f"{found[0]:.2g} ± {found[1]:.2g}"
+    if found is None:
+        return "--" if latex else "–"
+    pm = r" $\pm$ " if latex else " ± "
+    return f"{found[0]:.2g}{pm}{found[1]:.2g}"

@@ -115,6 +115,7 @@ def table1(runs: list[RunRecord]) -> pd.DataFrame:
         values = group["mauc"].to_numpy()
         mean, half = mean_ci95(values)
         low, high = bootstrap_ci(values)
+        paper = TABLE1.get((method, system), (None, None))
         rows.append(
             {
                 "method": method,
@@ -130,8 +131,8 @@ def table1(runs: list[RunRecord]) -> pd.DataFrame:
                 "mauc_iqm_high": high,
                 "inference_ms": float(group["ms"].median()),
                 "env_steps": int(group["steps"].max()) if group["steps"].notna().any() else None,
-                "paper_mauc": TABLE1.get((method, system), (None, None))[0],
-                "paper_ci95": TABLE1.get((method, system), (None, None))[1],
+                "paper_mauc": paper[0],
+                "paper_ci95": paper[1],
             }
         )
     return pd.DataFrame(rows)
@@ -181,7 +182,7 @@ def table_latex(table: pd.DataFrame) -> str:
             _cell(row, latex=True),
             _iqm_cell(row),
             f"{row['inference_ms']:.3g}",
-            published_cell(row["method"], row["system"]).replace("±", r"$\pm$").replace("–", "--"),
+            published_cell(row["method"], row["system"], latex=True),
         ]
         lines.append(" & ".join(cells) + r" \\")
     lines += [r"\bottomrule", r"\end{tabular}"]

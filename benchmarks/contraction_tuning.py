@@ -9,6 +9,7 @@ fixed-metric control (SPEC §13.1–§13.2).
     python benchmarks/contraction_tuning.py --study baselines --seeds 3  # PPO's, fixed metric's
     python benchmarks/contraction_tuning.py --study condition --systems turtlebot --seeds 3
     python benchmarks/contraction_tuning.py --study shape --systems car --seeds 3
+    python benchmarks/contraction_tuning.py --study blend --systems turtlebot --seeds 3
 
 Every method gets the same number of configurations, each trained with the ``quick`` preset
 and the same seeds through one resumable sweep (``benchmarks/runs/tuning-STUDY/CONFIG/``):
@@ -192,17 +193,32 @@ mean shape, diag(7.65, 7.73, 2.20, 2.41) (``metric_shape_car.md``, the 10 CAC se
 validation states). What it does not reach of CAC's score is the metric's variation over
 states and the certificate penalty, not its average weighting of the coordinates."""
 
+BLEND: dict[str, tuple[str, dict[str, Any]]] = {
+    "cac": ("cac", {}),
+    "cac-blend0.25": ("cac", {"cac.reward_metric_blend": 0.25}),
+    "cac-blend0.5": ("cac", {"cac.reward_metric_blend": 0.5}),
+    "fixed": ("cac-fixed-metric", {}),
+}
+"""A remedy for the TurtleBot (run with ``--systems turtlebot``), after the condition study:
+its CAC policies track the position better than the fixed metric's but the heading twice as
+badly, because the learned metric weighs the heading ~10× less. The reward's metric blended
+with the fixed one, (1 − β)·M̄ + β·s·I, puts a floor β·s under every coordinate's weight and
+keeps the learned metric's variation and the CMG's training (and certificate) as they are.
+β = 0 is today's CAC and the fixed metric is β = 1 without a CMG (their runs are the 10-seed
+table's seeds, copied in); β = 0.25 and 0.5 between them."""
+
 STUDIES = {
     "lr": LEARNING_RATE,
     "shape": SHAPE,
     "condition": CONDITION,
+    "blend": BLEND,
     "baselines": BASELINES,
     "contraction": CONFIGS,
     "geometry": GEOMETRY,
     "certificate": CERTIFICATE,
     "structure": STRUCTURE,
 }
-WITH_CERTIFICATES = ("certificate", "structure", "condition")
+WITH_CERTIFICATES = ("certificate", "structure", "condition", "blend")
 """Studies of the certificate itself: their tables add each run's test-bank certificate."""
 
 

@@ -237,6 +237,29 @@ def test_normalised_reward_is_scale_free(tmp_path):
     torch.testing.assert_close(traces, torch.full((6,), 4 * 5.0))
 
 
+def test_blended_reward_metric_lies_between_the_learned_and_the_fixed(tmp_path):
+    x = torch.rand(6, 4) * 2 - 1
+    _, learned = _cac(tmp_path, "a")
+    _, half = _cac(tmp_path, "b", **{"cac.reward_metric_blend": 0.5})
+    _, full = _cac(tmp_path, "c", **{"cac.reward_metric_blend": 1.0})
+    half.cmg.load_state_dict(learned.cmg.state_dict())
+    full.cmg.load_state_dict(learned.cmg.state_dict())
+    M = learned.reward_metric(x)
+    eye = 5.0 * torch.eye(4).expand(6, 4, 4)
+    torch.testing.assert_close(half.reward_metric(x), 0.5 * M + 0.5 * eye)
+    torch.testing.assert_close(full.reward_metric(x), eye)  # cac-fixed-metric's M = s·I
+    traces = torch.diagonal(half.reward_metric(x), dim1=-2, dim2=-1).sum(-1)
+    torch.testing.assert_close(traces, torch.full((6,), 4 * 5.0))
+    # Every eigenvalue is at least β·s: the floor under each coordinate's weight.
+    assert torch.linalg.eigvalsh(half.reward_metric(x)).min() >= 2.5 - 1e-5
+    with pytest.raises(ValueError, match=r"cac\.reward_metric_blend must lie in \[0, 1\]"):
+        preset_config("cac", "car", "smoke", **{"cac.reward_metric_blend": 1.5})
+    with pytest.raises(ValueError, match=r"needs cac\.reward_metric = 'normalised'"):
+        preset_config(
+            "cac", "car", "smoke", **{"cac.reward_metric_blend": 0.5, "cac.reward_metric": "raw"}
+        )
+
+
 def test_distance_form_is_the_unsquared_riemannian_distance(tmp_path):
     from cac.sim.rewards import metric_reward_from
 

@@ -102,7 +102,8 @@ class CACAlgorithm(PPOAlgorithm):
 
     def reward_metric(self, x: Tensor) -> Tensor:
         """The M of the reward at x: (N, n) → (N, n, n): the CMG's mean or this phase's sampled
-        field, normalised to trace n·s where so configured; no gradient."""
+        field, normalised to trace n·s where so configured, blended with s·I by
+        ``cac.reward_metric_blend``; no gradient."""
         c = self.config.cac
         with torch.no_grad():
             if self.reward_noise is None:
@@ -111,6 +112,9 @@ class CACAlgorithm(PPOAlgorithm):
                 M = metric_inverse(self.cmg.field_with(self.reward_noise)(x))
             if c.reward_metric == "normalised":
                 M = normalise_trace(M, self.system.n * c.metric_scale)
+            if c.reward_metric_blend > 0:
+                eye = torch.eye(self.system.n, dtype=M.dtype, device=M.device)
+                M = (1 - c.reward_metric_blend) * M + c.reward_metric_blend * c.metric_scale * eye
         return M
 
     def reward(self) -> RewardFn:

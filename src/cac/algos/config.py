@@ -70,6 +70,12 @@ class CACConfig:
     reward_metric: str = "normalised"
     """The M of Eq. (10): ``raw`` (the CMG's M = W⁻¹, whose scale Eq. 3–5 leave free, so the
     bounds on W set it) or ``normalised`` (M̄ = M·n·s / tr M, SPEC §13.1)."""
+    reward_metric_blend: float = 0.0
+    """β: the reward's metric is (1 − β)·M̄ + β·s·I, the normalised learned metric blended with
+    the fixed one (both of trace n·s; needs ``reward_metric = "normalised"``). 0 is CAC's
+    metric, 1 is ``cac-fixed-metric``'s reward with the CMG still trained. A floor under the
+    weight of every coordinate: the TurtleBot's learned metric weighs its heading ~10× less than
+    its position (``benchmarks/results/metric_shape_turtlebot.md``)."""
     reward_form: str = "squared"
     """``squared``: r = 1/(1 + δxᵀMδx) (Eq. 10); ``distance``: r = 1/(1 + √(δxᵀMδx))."""
     metric_sample: str = "mean"
@@ -125,6 +131,15 @@ class CACConfig:
             )
         if not self.metric_scale > 0:
             raise ValueError(f"cac.metric_scale must be positive, got {self.metric_scale}")
+        if not 0 <= self.reward_metric_blend <= 1:
+            raise ValueError(
+                f"cac.reward_metric_blend must lie in [0, 1], got {self.reward_metric_blend}"
+            )
+        if self.reward_metric_blend > 0 and self.reward_metric != "normalised":
+            raise ValueError(
+                "cac.reward_metric_blend needs cac.reward_metric = 'normalised' (a raw metric's "
+                f"scale is not that of s·I), got {self.reward_metric!r}"
+            )
         if not all(w > 0 for w in self.metric_weights):
             raise ValueError(f"cac.metric_weights must be positive, got {self.metric_weights}")
         if self.cmg_warmup_steps < 0:

@@ -1,0 +1,203 @@
+"""How well can anything track the NeuralLander's references? A true-model oracle beside the runs.
+
+    python benchmarks/tracking_floor.py --runs benchmarks/runs/contraction --out benchmarks/results
+
+Every method trained on the NeuralLander ends its test episodes at ~0.3 of the initial error,
+and their test MAUCs lie within 0.015 of each other. This asks whether the task, not the
+controllers, sets that floor. The oracle knows the true model: it cancels the residual force's
+difference, δu = −(F_a(x) − F_a(x*))/m − k_p δp − k_d δv, and the simulator clips u* + δu to U
+as for every controller. Its gains (k_p, k_d) are chosen on the **validation** bank, per
+condition, from a small grid; the table gives its test-bank scores. The conditions lift, one at
+a time and together, the two constraints the simulator imposes: the control box U (its
+half-widths × 100 around its centre) and the state box X along the velocities (clip to
+[−2, 2] m/s instead of [−1, 1]), with the references of the nominal task kept. Beside the oracle,
+every finished NeuralLander run under ``--runs`` on the nominal task, and the reference bank's
+own statistics. Writes ``OUT/tracking_floor.{md,json}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from cac.eval.banks import EvalBank, make_bank
+from cac.eval.controllers import Controller
+from cac.eval.harness import rollout
+from cac.eval.metrics import clustered_mean_ci95, mauc, mean_ci95, normalised_error
+from cac.runs import find_runs, load_controller
+from cac.runtime import machine_info, write_report
+from cac.sim.tracking import Observation
+from cac.systems.neural_lander import NeuralLander
+
+GAINS = ((4.0, 4.0), (9.0, 6.0), (25.0, 10.0), (100.0, 20.0))
+"""(k_p, k_d) tried for the oracle: critically damped or close, natural frequency 2–10 rad/s."""
+CONDITIONS = (("nominal", 1.0, 1.0), ("U × 100", 100.0, 1.0), ("v ∈ [−2, 2]", 1.0, 2.0))
+CONDITIONS += (("U × 100, v ∈ [−2, 2]", 100.0, 2.0),)
+"""(label, factor on U's half-widths, velocity bound of X in m/s)."""
+AT_BOUND = 0.999
+
+
+class Oracle:
+    """δu = −(F_a(x) − F_a(x*))/m − k_p δp − k_d δv with the true residual F_a."""
+
+    def __init__(self, system: NeuralLander, kp: float, kd: float) -> None:
+        self.system, self.kp, self.kd = system, kp, kd
+
+    def __call__(self, obs: Observation) -> Tensor:
+        s = self.system
+        residual = (s.aero_force(obs.x) - s.aero_force(obs.x_ref)) / s.params.mass
+        error = obs.x - obs.x_ref
+        return -residual - self.kp * error[:, :3] - self.kd * error[:, 3:]
+
+
+def lander(u_factor: float, v_bound: float) -> NeuralLander:
+    """The NeuralLander with U's half-widths × ``u_factor`` and |v| clipped at ``v_bound``."""
+    spec = NeuralLander.SPEC
+    (u_lo, u_hi), (x_lo, x_hi) = spec.u_bounds, spec.x_bounds
+    centre = [(a + b) / 2 for a, b in zip(u_lo, u_hi, strict=True)]
+    u_bounds = tuple(
+        tuple(c + u_factor * (b - c) for c, b in zip(centre, side, strict=True))
+        for side in (u_lo, u_hi)
+    )
+    x_bounds = (x_lo[:3] + (-v_bound,) * 3, x_hi[:3] + (v_bound,) * 3)
+    return type(
+        "Lander",
+        (NeuralLander,),
+        {"SPEC": dataclasses.replace(spec, u_bounds=u_bounds, x_bounds=x_bounds)},
+    )()
+
+
+def scores(system: NeuralLander, controller: Controller, bank: EvalBank) -> dict[str, Any]:
+    """MAUC per episode, the mean final normalised error, and the final |δp_x| of episodes that
+    start behind (δp_x < 0) and ahead of their reference."""
+    r = rollout(system, controller, bank)
+    norm = normalised_error(r.error_norm)
+    final = norm.gather(1, r.steps[:, None])[:, 0]
+    last = r.steps[:, None, None].expand(-1, 1, r.x.shape[2])
+    dpx_end = (r.x.gather(1, last) - r.x_ref.gather(1, last))[:, 0, 0]
+    behind = bank.x_err[:, 0] < 0
+    return {
+        "mauc": mauc(norm, r.steps, r.length, system.spec.dt),
+        "final": float(final.mean()),
+        "dpx_behind": float(dpx_end[behind].abs().mean()),
+        "dpx_ahead": float(dpx_end[~behind].abs().mean()),
+        "v_x_at_bound": float((r.x[:, 1:, 3].abs() >= AT_BOUND * system.x_max[3]).float().mean()),
+    }
+
+
+def reference_stats(system: NeuralLander, bank: EvalBank) -> dict[str, list[float]]:
+    """Fractions of reference steps with a velocity at X's bound and a control at ref_clip · U."""
+    refs, clip = bank.references, system.spec.ref_clip
+    v = refs.x[:, :, 3:].abs()
+    u = refs.u
+    at_u = (u <= clip * system.u_min + 1e-4) | (u >= clip * system.u_max - 1e-4)
+    return {
+        "velocity_at_bound": (v >= AT_BOUND * system.x_max[3:]).float().mean((0, 1)).tolist(),
+        "control_at_clip": at_u.float().mean((0, 1)).tolist(),
+    }
+
+
+def oracle_rows(test: EvalBank, validation: EvalBank) -> list[dict[str, Any]]:
+    rows = []
+    for label, u_factor, v_bound in CONDITIONS:
+        system = lander(u_factor, v_bound)
+        chosen = min(
+            GAINS,
+            key=lambda g: float(scores(system, Oracle(system, *g), validation)["mauc"].mean()),
+        )
+        result = scores(system, Oracle(system, *chosen), test)
+        rows.append(
+            {
+                "what": f"oracle, {label}",
+                "gains": list(chosen),
+                "mauc": clustered_mean_ci95(result.pop("mauc"), test.ref_index),
+                **result,
+            }
+        )
+    return rows
+
+
+def run_rows(root: str, test: EvalBank) -> list[dict[str, Any]]:
+    system = lander(1.0, 1.0)
+    cells: dict[str, list[dict[str, Any]]] = {}
+    records, _ = find_runs(root)
+    for record in records:
+        if record.system == "neurallander" and (Path(record.path) / "policy.pt").is_file():
+            cells.setdefault(record.method, []).append(
+                scores(system, load_controller(record.path), test)
+            )
+    rows = []
+    for method, per_seed in sorted(cells.items()):
+        rows.append(
+            {
+                "what": f"{method} (trained runs), nominal",
+                "seeds": len(per_seed),
+                "mauc": mean_ci95([float(s["mauc"].mean()) for s in per_seed]),
+                **{
+                    k: float(np.mean([s[k] for s in per_seed]))
+                    for k in ("final", "dpx_behind", "dpx_ahead", "v_x_at_bound")
+                },
+            }
+        )
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--runs", default="benchmarks/runs/contraction")
+    parser.add_argument("--out", default="benchmarks/results")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    nominal = lander(1.0, 1.0)
+    test, validation = make_bank(nominal, "test"), make_bank(nominal, "validation")
+    refs = reference_stats(nominal, test)
+    rows = oracle_rows(test, validation) + run_rows(args.runs, test)
+
+    def pct(values: list[float]) -> str:
+        return ", ".join(f"{100 * v:.0f}%" for v in values)
+
+    table = [
+        "Reference bank (test, 100 references): steps with |v*| at X's bound (v_x, v_y, v_z): "
+        f"{pct(refs['velocity_at_bound'])}; with u* at the reference clip 0.75 · U "
+        f"(a_x, a_y, a_z): {pct(refs['control_at_clip'])}.",
+        "",
+        "Test bank (100 × 10). MAUC: mean ± 95% CI over episodes clustered by reference "
+        "(oracle) or over seeds (runs). "
+        "Final: mean normalised error at the last step. |δp_x| at the end, in metres, of the "
+        "episodes that start behind and ahead of their reference. v_x at bound: share of the "
+        "robot's steps with |v_x| at X's bound.",
+        "",
+        "| controller, condition | gains (k_p, k_d) / seeds | test MAUC | final | "
+        "\\|δp_x\\| end, behind | ahead | v_x at bound |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        mean, ci = r["mauc"]
+        how = f"{r['gains'][0]:g}, {r['gains'][1]:g}" if "gains" in r else str(r["seeds"])
+        ci_text = "" if ci is None else f" ± {ci:.3f}"
+        table.append(
+            f"| {r['what']} | {how} | {mean:.3f}{ci_text} | {r['final']:.3f} "
+            f"| {r['dpx_behind']:.3f} | {r['dpx_ahead']:.3f} | {100 * r['v_x_at_bound']:.0f}% |"
+        )
+    given = sys.argv[1:] if argv is None else argv
+    write_report(
+        Path(args.out),
+        "tracking_floor",
+        "NeuralLander: what the task lets any controller reach",
+        table,
+        machine_info(" ".join(["python benchmarks/tracking_floor.py", *given])),
+        {"references": refs, "rows": rows},
+    )
+    print("\n".join(table))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -10,6 +10,7 @@ fixed-metric control (SPEC §13.1–§13.2).
     python benchmarks/contraction_tuning.py --study condition --systems turtlebot --seeds 3
     python benchmarks/contraction_tuning.py --study shape --systems car --seeds 3
     python benchmarks/contraction_tuning.py --study blend --systems turtlebot --seeds 3
+    python benchmarks/contraction_tuning.py --study penalty --systems pvtol --seeds 3
 
 Every method gets the same number of configurations, each trained with the ``quick`` preset
 and the same seeds through one resumable sweep (``benchmarks/runs/tuning-STUDY/CONFIG/``):
@@ -207,7 +208,22 @@ keeps the learned metric's variation and the CMG's training (and certificate) as
 β = 0 is today's CAC and the fixed metric is β = 1 without a CMG (their runs are the 10-seed
 table's seeds, copied in); β = 0.25 and 0.5 between them."""
 
+PENALTY: dict[str, tuple[str, dict[str, Any]]] = {
+    "cac": ("cac", {}),
+    "cac-no-penalty": ("cac", {"cac.actor_certificate": 0.0}),
+    "cac-actor-cert1": ("cac", {"cac.actor_certificate": 1.0}),
+    "cac-cmg-steps32": ("cac", {"cac.cmg_steps": 32}),
+    "fixed": ("cac-fixed-metric", {}),
+}
+"""PVTOL's certificate (run with ``--systems pvtol``): today's ``quick`` CAC certifies 63% of
+visited test states under the true model, short of issue 12's 90%. Some gain K would certify
+84% of them with the same metric, so 21 points are the policy's and 16 the metric's. The
+penalty at weight 1 instead of 0.1 presses on the policy's part, 32 CMG steps a phase instead
+of 16 on the metric's. Today's CAC, CAC without the penalty and the fixed metric are the
+10-seed table's seeds and ``benchmarks/runs/pvtol-no-penalty``'s, copied in."""
+
 STUDIES = {
+    "penalty": PENALTY,
     "lr": LEARNING_RATE,
     "shape": SHAPE,
     "condition": CONDITION,
@@ -218,7 +234,7 @@ STUDIES = {
     "certificate": CERTIFICATE,
     "structure": STRUCTURE,
 }
-WITH_CERTIFICATES = ("certificate", "structure", "condition", "blend")
+WITH_CERTIFICATES = ("certificate", "structure", "condition", "blend", "penalty")
 """Studies of the certificate itself: their tables add each run's test-bank certificate."""
 
 

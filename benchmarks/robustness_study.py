@@ -1,7 +1,8 @@
 """Issue 12's robustness check: CAC, PPO and the fixed metric under disturbance, model mismatch
 and delay, and the TurtleBot sim-to-real protocol, on the runs of ``benchmarks/contraction.py``.
 
-    python benchmarks/robustness_study.py [--runs benchmarks/runs/contraction] [--seeds 3]
+    python benchmarks/robustness_study.py [--runs benchmarks/runs/contraction] [--seeds 3] \
+        [--systems car,turtlebot,pvtol]
 
 Evaluates only (nothing is trained): each study is one ``cac robustness`` over seeds 0 … S−1 of
 every method, written to ``benchmarks/results/robustness-v2/SYSTEM-STUDY/``, and one
@@ -23,7 +24,9 @@ STUDIES = {
     ("turtlebot", "disturbance"): "0,0.05,0.1,0.2",
     ("turtlebot", "delay"): "0,1,2,3",
     ("turtlebot", "param:c1"): "0.8,0.9,1,1.1,1.2",
+    ("pvtol", "disturbance"): "0,0.5,1,2",
     ("pvtol", "param:mass"): "0.8,0.9,1,1.1,1.2",
+    ("neurallander", "param:mass"): "0.8,0.9,1,1.1,1.2",
 }
 """(system, what varies) → levels; ``param:NAME`` scales a physical constant (model mismatch)."""
 
@@ -33,7 +36,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=Path, default=Path("benchmarks/runs/contraction/runs"))
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/robustness-v2"))
+    parser.add_argument(
+        "--systems", default="", help="only these systems' studies (comma list; default: all)"
+    )
     args = parser.parse_args(argv)
+    wanted = {s for s in args.systems.split(",") if s} or {s for s, _ in STUDIES}
 
     def runs(system: str) -> list[str] | None:
         dirs = [args.runs / system / m / f"seed{s}" for m in METHODS for s in range(args.seeds)]
@@ -45,13 +52,15 @@ def main(argv: list[str] | None = None) -> int:
 
     status = 0
     for (system, vary), levels in STUDIES.items():
+        if system not in wanted:
+            continue
         found = runs(system)
         if found is None:
             continue
         name = f"{system}-{vary.replace('param:', '')}"
         argv_ = ["robustness", *found, "--vary", vary, "--levels", levels]
         status |= cac([*argv_, "--out", str(args.out / name)])
-    found = runs("turtlebot")
+    found = runs("turtlebot") if "turtlebot" in wanted else None
     if found is not None:
         status |= cac(["sim2real", *found, "--out", str(args.out / "sim2real")])
     return status

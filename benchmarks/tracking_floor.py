@@ -11,8 +11,9 @@ condition, from a small grid; the table gives its test-bank scores. The conditio
 a time and together, the two constraints the simulator imposes: the control box U (its
 half-widths × 100 around its centre) and the state box X along the velocities (clip to
 [−2, 2] m/s instead of [−1, 1]), with the references of the nominal task kept. Beside the oracle,
-every finished NeuralLander run under ``--runs`` on the nominal task, and the reference bank's
-own statistics. Writes ``OUT/tracking_floor.{md,json}``.
+every finished NeuralLander run under ``--runs`` on the nominal task; and, for every built-in
+system, how much of its test bank's references run along a bound of X or of U.
+Writes ``OUT/tracking_floor.{md,json}``.
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ from cac.eval.metrics import clustered_mean_ci95, mauc, mean_ci95, normalised_er
 from cac.runs import find_runs, load_controller
 from cac.runtime import machine_info, write_report
 from cac.sim.tracking import Observation
+from cac.systems import make_system
+from cac.systems.base import ControlAffineSystem
 from cac.systems.neural_lander import NeuralLander
 
 GAINS = ((4.0, 4.0), (9.0, 6.0), (25.0, 10.0), (100.0, 20.0))
@@ -42,6 +45,7 @@ CONDITIONS = (("nominal", 1.0, 1.0), ("U × 100", 100.0, 1.0), ("v ∈ [−2, 2]
 CONDITIONS += (("U × 100, v ∈ [−2, 2]", 100.0, 2.0),)
 """(label, factor on U's half-widths, velocity bound of X in m/s)."""
 AT_BOUND = 0.999
+REFERENCE_SYSTEMS = ("car", "pvtol", "neurallander", "quadrotor", "turtlebot")
 
 
 class Oracle:
@@ -92,15 +96,22 @@ def scores(system: NeuralLander, controller: Controller, bank: EvalBank) -> dict
     }
 
 
-def reference_stats(system: NeuralLander, bank: EvalBank) -> dict[str, list[float]]:
-    """Fractions of reference steps with a velocity at X's bound and a control at ref_clip · U."""
-    refs, clip = bank.references, system.spec.ref_clip
-    v = refs.x[:, :, 3:].abs()
-    u = refs.u
-    at_u = (u <= clip * system.u_min + 1e-4) | (u >= clip * system.u_max - 1e-4)
+def reference_stats(system: ControlAffineSystem) -> dict[str, dict[str, float]]:
+    """Fractions of the test bank's reference steps with each state coordinate at its bound in
+    X (within 0.1% of the box's width) and each control at the reference clip ref_clip · U."""
+    refs, clip = make_bank(system, "test").references, system.spec.ref_clip
+    width = system.x_max - system.x_min
+    near = 1e-3 * width
+    at_x = (refs.x <= system.x_min + near) | (refs.x >= system.x_max - near)
+    at_u = (refs.u <= clip * system.u_min + 1e-4) | (refs.u >= clip * system.u_max - 1e-4)
+    spec = system.spec
     return {
-        "velocity_at_bound": (v >= AT_BOUND * system.x_max[3:]).float().mean((0, 1)).tolist(),
-        "control_at_clip": at_u.float().mean((0, 1)).tolist(),
+        "state_at_bound": dict(
+            zip(spec.state_names, at_x.float().mean((0, 1)).tolist(), strict=True)
+        ),
+        "control_at_clip": dict(
+            zip(spec.control_names, at_u.float().mean((0, 1)).tolist(), strict=True)
+        ),
     }
 
 
@@ -157,16 +168,30 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     nominal = lander(1.0, 1.0)
     test, validation = make_bank(nominal, "test"), make_bank(nominal, "validation")
-    refs = reference_stats(nominal, test)
+    refs = {name: reference_stats(make_system(name)) for name in REFERENCE_SYSTEMS}
     rows = oracle_rows(test, validation) + run_rows(args.runs, test)
 
     def pct(values: list[float]) -> str:
         return ", ".join(f"{100 * v:.0f}%" for v in values)
 
+    def shares(values: dict[str, float]) -> str:
+        held = [f"{name} {100 * v:.0f}%" for name, v in values.items() if v >= 0.01]
+        return ", ".join(held) or "none"
+
     table = [
-        "Reference bank (test, 100 references): steps with |v*| at X's bound (v_x, v_y, v_z): "
-        f"{pct(refs['velocity_at_bound'])}; with u* at the reference clip 0.75 · U "
-        f"(a_x, a_y, a_z): {pct(refs['control_at_clip'])}.",
+        "Test banks' references (100 each): the share of reference steps with a state "
+        "coordinate at its bound in X (listed where ≥ 1%), and with a control at the reference "
+        "clip 0.75 · U. A reference that runs along a bound the simulator clips the robot to "
+        "cannot be caught up with from behind.",
+        "",
+        "| system | state at X's bound | control at 0.75 · U |",
+        "|---|---|---|",
+        *(
+            f"| {name} | {shares(r['state_at_bound'])} | {shares(r['control_at_clip'])} |"
+            for name, r in refs.items()
+        ),
+        "",
+        "The NeuralLander:",
         "",
         "Test bank (100 × 10). MAUC: mean ± 95% CI over episodes clustered by reference "
         "(oracle) or over seeds (runs). "

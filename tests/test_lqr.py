@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from cac.control.lqr import LQRConfig, LQRController, gain_schedule, linearise
-from cac.control.riccati import RiccatiError, lqr_gain
+from cac.control.riccati import RiccatiError, lqr_gain, lqr_gains
 from cac.eval.banks import make_bank
 from cac.eval.controllers import OpenLoop
 from cac.eval.harness import rollout
@@ -23,6 +23,44 @@ def test_scalar_integrator_matches_the_closed_form(q, r):
     K, P = lqr_gain(np.zeros((1, 1)), np.ones((1, 1)), q * np.eye(1), r * np.eye(1))
     assert P[0, 0] == pytest.approx(math.sqrt(q * r))
     assert K[0, 0] == pytest.approx(math.sqrt(q / r))
+
+
+@pytest.mark.parametrize(("q", "r"), [(1.0, 1.0), (4.0, 0.25), (0.5, 2.0)])
+def test_batched_solve_matches_the_scalar_closed_form(q, r):
+    K, P, ok = lqr_gains(
+        torch.zeros(1, 1, 1), torch.ones(1, 1, 1), q * torch.eye(1), r * torch.eye(1)
+    )
+    assert bool(ok.all())
+    assert float(P) == pytest.approx(math.sqrt(q * r), rel=1e-12)
+    assert float(K) == pytest.approx(math.sqrt(q / r), rel=1e-12)
+
+
+def test_batched_solve_matches_scipy_on_random_pairs():
+    generator = torch.Generator().manual_seed(0)
+    n, m = 6, 2
+    A = torch.randn(64, n, n, generator=generator, dtype=torch.float64)
+    B = torch.randn(64, n, m, generator=generator, dtype=torch.float64)
+    Q, R = 2.0 * torch.eye(n, dtype=torch.float64), 0.5 * torch.eye(m, dtype=torch.float64)
+    K, P, ok = lqr_gains(A, B, Q, R)
+    assert bool(ok.all())
+    for i in range(A.shape[0]):
+        K_ref, P_ref = lqr_gain(A[i].numpy(), B[i].numpy(), Q.numpy(), R.numpy())
+        np.testing.assert_allclose(P[i].numpy(), P_ref, rtol=1e-9, atol=1e-10)
+        np.testing.assert_allclose(K[i].numpy(), K_ref, rtol=1e-9, atol=1e-10)
+
+
+def test_batched_solve_rejects_only_the_unstabilisable_pairs():
+    # B drives x₁ only; ẋ₂ = 0 (marginal) and ẋ₂ = x₂ cannot be stabilised, ẋ₂ = −x₂ can.
+    A = torch.stack((torch.zeros(2, 2), torch.eye(2), -torch.eye(2)))
+    B = torch.tensor([[1.0], [0.0]]).expand(3, 2, 1)
+    _, _, ok = lqr_gains(A, B, torch.eye(2), torch.eye(1))
+    assert ok.tolist() == [False, False, True]
+    controller = LQRController(Linear())
+    K, failed = controller.gains.solve(A, B)
+    assert failed.tolist() == [True, True, False] and controller.fallbacks == 2
+    assert bool((K[:2] == 0).all())
+    K_ref, _ = lqr_gain(-np.eye(2), np.array([[1.0], [0.0]]), np.eye(2), np.eye(1))
+    np.testing.assert_allclose(K[2].numpy(), K_ref, rtol=1e-9)
 
 
 def test_double_integrator_textbook_gain_through_the_controller():

@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 from torch.func import jacrev, vmap
 
-from cac.control.riccati import RiccatiError, lqr_gain
+from cac.control.riccati import RiccatiError, lqr_gain, lqr_gains
 from cac.sim.references import ReferenceBank
 from cac.sim.tracking import Observation
 from cac.systems.base import ControlAffineSystem
@@ -59,22 +59,25 @@ class LQRGains:
     def solve(self, A: Tensor, B: Tensor, previous: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """K: (N, m, n) for A: (N, n, n), B: (N, n, m), and the (N,) mask of failed solves.
 
-        scipy solves one CARE at a time, hence the loop; failed solves keep ``previous``
-        (zero if None) and are counted in ``fallbacks``.
+        All N CAREs are solved at once (:func:`~cac.control.riccati.lqr_gains`); a pair that
+        solve does not certify is retried with scipy's Schur solver alone, and one that fails
+        there too keeps ``previous`` (zero if None) and is counted in ``fallbacks``.
         """
-        A_np, B_np = A.double().numpy(), B.double().numpy()
-        K = np.zeros((A.shape[0], self.m, self.n))
+        K, _, ok = lqr_gains(A, B, torch.from_numpy(self.Q), torch.from_numpy(self.R))
         if previous is not None:
-            K[:] = previous.double().numpy()
-        failed = np.zeros(A.shape[0], dtype=bool)
-        for i in range(A.shape[0]):
+            K = torch.where(ok[:, None, None], K, previous.double())
+        else:
+            K = torch.where(ok[:, None, None], K, torch.zeros_like(K))
+        failed = ~ok
+        for i in failed.nonzero().flatten().tolist():
             try:
-                K[i] = lqr_gain(A_np[i], B_np[i], self.Q, self.R)[0]
+                gain = lqr_gain(A[i].double().numpy(), B[i].double().numpy(), self.Q, self.R)[0]
             except RiccatiError:
-                failed[i] = True
+                continue
+            K[i], failed[i] = torch.from_numpy(gain), False
         self.solves += A.shape[0]
         self.fallbacks += int(failed.sum())
-        return torch.from_numpy(K), torch.from_numpy(failed)
+        return K, failed
 
 
 class RiccatiController:

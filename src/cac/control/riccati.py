@@ -1,9 +1,24 @@
-"""Continuous-time LQR gains from the algebraic Riccati equation (scipy's Schur solver)."""
+"""Continuous-time LQR gains from the algebraic Riccati equation (CARE).
+
+:func:`lqr_gains` solves a batch of CAREs at once through the matrix sign function of their
+Hamiltonians (batched inverses, no loop over the batch); :func:`lqr_gain` is scipy's Schur
+solver for one, the reference the batched solver is tested against and the fallback for a
+pair the batched solve does not certify.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 import scipy.linalg
+import torch
+from torch import Tensor
+
+SIGN_ITERATIONS = 60
+"""Cap on the scaled Newton iterations of the sign function (well-posed CAREs take ~10)."""
+SIGN_TOLERANCE = 1e-12
+"""Relative change of the iterate below which the sign function has converged."""
+RESIDUAL_TOLERANCE = 1e-8
+"""Relative CARE residual above which a batched solution is not accepted."""
 
 
 class RiccatiError(ValueError):
@@ -33,3 +48,49 @@ def lqr_gain(
     if not (np.isfinite(P).all() and (closed.real < 0).all()):
         raise RiccatiError("no stabilising solution: (A, B) is not stabilisable")
     return K, P
+
+
+def lqr_gains(A: Tensor, B: Tensor, Q: Tensor, R: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """K = R⁻¹BᵀP for a batch of CAREs AᵀP + PA − PBR⁻¹BᵀP + Q = 0, in float64.
+
+    A: (N, n, n), B: (N, n, m), Q: (n, n) ≻ 0, R: (m, m) ≻ 0 → K: (N, m, n), P: (N, n, n) and
+    ok: (N,) bool. P comes from the sign function S of the Hamiltonian H = [[A, −G], [−Q, −Aᵀ]],
+    G = BR⁻¹Bᵀ, by Newton's iteration Z ← (cZ + (cZ)⁻¹)/2 with determinant scaling
+    c = |det Z|^(−1/2n); the stabilising P then solves [S₁₂; S₂₂ + I] P = −[S₁₁ + I; S₂₁]
+    (Roberts; Byers). ``ok`` holds where P is finite, its relative CARE residual is below
+    ``RESIDUAL_TOLERANCE`` and A − BK is Hurwitz; elsewhere (a pair that is not stabilisable,
+    or one too close to it for the iteration) K and P are not to be used.
+    """
+    A, B = A.double(), B.double()
+    Q, R = Q.double(), R.double()
+    N, n, _ = A.shape
+    G = B @ torch.linalg.solve(R, B.transpose(-1, -2))
+    H = torch.cat(
+        (torch.cat((A, -G), -1), torch.cat((-Q.expand(N, n, n), -A.transpose(-1, -2)), -1)), -2
+    )
+    Z = H
+    for _ in range(SIGN_ITERATIONS):
+        _, logdet = torch.linalg.slogdet(Z)
+        c = torch.exp(-logdet / (2 * n))[:, None, None]
+        # A singular iterate (an eigenvalue of H on the imaginary axis) gives inf/NaN rows,
+        # which the checks below reject; the other rows are unaffected.
+        Z_next = 0.5 * (c * Z + torch.linalg.inv_ex(Z).inverse / c)
+        change = (Z_next - Z).flatten(1).norm(dim=1) / Z_next.flatten(1).norm(dim=1)
+        Z = Z_next
+        if not bool((change > SIGN_TOLERANCE).any()):
+            break
+    eye = torch.eye(n, dtype=A.dtype)
+    finite = torch.isfinite(Z).flatten(1).all(dim=1)
+    Z_ok = torch.where(finite[:, None, None], Z, torch.zeros_like(Z))
+    S11, S12, S21, S22 = Z_ok[:, :n, :n], Z_ok[:, :n, n:], Z_ok[:, n:, :n], Z_ok[:, n:, n:]
+    P = torch.linalg.lstsq(torch.cat((S12, S22 + eye), -2), -torch.cat((S11 + eye, S21), -2))
+    P = 0.5 * (P.solution + P.solution.transpose(-1, -2))
+    K = torch.linalg.solve(R, B.transpose(-1, -2) @ P)
+    AtP = A.transpose(-1, -2) @ P
+    residual = AtP + AtP.transpose(-1, -2) - P @ G @ P + Q
+    scale = AtP.flatten(1).norm(dim=1) + (P @ G @ P).flatten(1).norm(dim=1) + Q.norm()
+    ok = finite & torch.isfinite(P).flatten(1).all(dim=1)
+    ok &= residual.flatten(1).norm(dim=1) <= RESIDUAL_TOLERANCE * scale
+    closed = torch.linalg.eigvals(torch.where(ok[:, None, None], A - B @ K, -eye))
+    ok &= (closed.real < 0).all(dim=1)
+    return K, P, ok

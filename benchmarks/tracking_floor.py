@@ -12,7 +12,8 @@ a time and together, the two constraints the simulator imposes: the control box 
 half-widths × 100 around its centre) and the state box X along the velocities (clip to
 [−2, 2] m/s instead of [−1, 1]), with the references of the nominal task kept. Beside the oracle,
 every finished NeuralLander run under ``--runs`` on the nominal task; and, for every built-in
-system, how much of its test bank's references run along a bound of X or of U.
+system, how much of its test bank's references run along a bound of X or of U, and LQR on the
+true model under the same four conditions.
 Writes ``OUT/tracking_floor.{md,json}``.
 """
 
@@ -22,12 +23,13 @@ import argparse
 import dataclasses
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from cac.control.lqr import LQRController
 from cac.eval.banks import EvalBank, make_bank
 from cac.eval.controllers import Controller
 from cac.eval.harness import rollout
@@ -41,9 +43,10 @@ from cac.systems.neural_lander import NeuralLander
 
 GAINS = ((4.0, 4.0), (9.0, 6.0), (25.0, 10.0), (100.0, 20.0))
 """(k_p, k_d) tried for the oracle: critically damped or close, natural frequency 2–10 rad/s."""
-CONDITIONS = (("nominal", 1.0, 1.0), ("U × 100", 100.0, 1.0), ("v ∈ [−2, 2]", 1.0, 2.0))
-CONDITIONS += (("U × 100, v ∈ [−2, 2]", 100.0, 2.0),)
-"""(label, factor on U's half-widths, velocity bound of X in m/s)."""
+CONDITIONS = (("nominal", 1.0, 1.0), ("U × 100", 100.0, 1.0), ("X × 2", 1.0, 2.0))
+CONDITIONS += (("U × 100, X × 2", 100.0, 2.0),)
+"""(label, factor on U's half-widths, factor on X's half-widths off the positions: for the
+NeuralLander, X × 2 clips the velocities to [−2, 2] m/s instead of [−1, 1])."""
 AT_BOUND = 0.999
 REFERENCE_SYSTEMS = ("car", "pvtol", "neurallander", "quadrotor", "turtlebot")
 
@@ -61,24 +64,33 @@ class Oracle:
         return -residual - self.kp * error[:, :3] - self.kd * error[:, 3:]
 
 
-def lander(u_factor: float, v_bound: float) -> NeuralLander:
-    """The NeuralLander with U's half-widths × ``u_factor`` and |v| clipped at ``v_bound``."""
-    spec = NeuralLander.SPEC
-    (u_lo, u_hi), (x_lo, x_hi) = spec.u_bounds, spec.x_bounds
-    centre = [(a + b) / 2 for a, b in zip(u_lo, u_hi, strict=True)]
-    u_bounds = tuple(
-        tuple(c + u_factor * (b - c) for c, b in zip(centre, side, strict=True))
-        for side in (u_lo, u_hi)
+def relaxed(name: str, u_factor: float, x_factor: float) -> ControlAffineSystem:
+    """System ``name`` with U's half-widths × ``u_factor`` and X's × ``x_factor`` along the
+    coordinates that are not positions (the box the simulator clips the state to; positions
+    keep theirs, whose bounds end an episode), both about their centres."""
+    nominal = make_system(name)
+    spec = nominal.spec
+
+    def widen(bounds: tuple, factor: float, keep: tuple[int, ...] = ()) -> tuple:
+        lo, hi = bounds
+        centre = [(a + b) / 2 for a, b in zip(lo, hi, strict=True)]
+        return tuple(
+            tuple(
+                v if i in keep else c + factor * (v - c)
+                for i, (c, v) in enumerate(zip(centre, side, strict=True))
+            )
+            for side in (lo, hi)
+        )
+
+    changed = dataclasses.replace(
+        spec,
+        u_bounds=widen(spec.u_bounds, u_factor),
+        x_bounds=widen(spec.x_bounds, x_factor, spec.position_idx),
     )
-    x_bounds = (x_lo[:3] + (-v_bound,) * 3, x_hi[:3] + (v_bound,) * 3)
-    return type(
-        "Lander",
-        (NeuralLander,),
-        {"SPEC": dataclasses.replace(spec, u_bounds=u_bounds, x_bounds=x_bounds)},
-    )()
+    return type(type(nominal).__name__, (type(nominal),), {"SPEC": changed})()
 
 
-def scores(system: NeuralLander, controller: Controller, bank: EvalBank) -> dict[str, Any]:
+def scores(system: ControlAffineSystem, controller: Controller, bank: EvalBank) -> dict[str, Any]:
     """MAUC per episode, the mean final normalised error, and the final |δp_x| of episodes that
     start behind (δp_x < 0) and ahead of their reference."""
     r = rollout(system, controller, bank)
@@ -117,8 +129,8 @@ def reference_stats(system: ControlAffineSystem) -> dict[str, dict[str, float]]:
 
 def oracle_rows(test: EvalBank, validation: EvalBank) -> list[dict[str, Any]]:
     rows = []
-    for label, u_factor, v_bound in CONDITIONS:
-        system = lander(u_factor, v_bound)
+    for label, u_factor, x_factor in CONDITIONS:
+        system = cast(NeuralLander, relaxed("neurallander", u_factor, x_factor))
         chosen = min(
             GAINS,
             key=lambda g: float(scores(system, Oracle(system, *g), validation)["mauc"].mean()),
@@ -136,7 +148,7 @@ def oracle_rows(test: EvalBank, validation: EvalBank) -> list[dict[str, Any]]:
 
 
 def run_rows(root: str, test: EvalBank) -> list[dict[str, Any]]:
-    system = lander(1.0, 1.0)
+    system = make_system("neurallander")
     cells: dict[str, list[dict[str, Any]]] = {}
     records, _ = find_runs(root)
     for record in records:
@@ -160,16 +172,45 @@ def run_rows(root: str, test: EvalBank) -> list[dict[str, Any]]:
     return rows
 
 
+def lqr_rows(root: str) -> list[dict[str, Any]]:
+    """Per system: the test MAUC of LQR on the **true** model (linearised at each (x*ₖ, u*ₖ),
+    Q = I, R = I) under every condition, and the mean test MAUC over seeds of each method
+    trained on the nominal task under ``root`` (``summary.json``)."""
+    records, _ = find_runs(root)
+    rows = []
+    for name in REFERENCE_SYSTEMS:
+        test = make_bank(make_system(name), "test")
+        lqr = {}
+        for label, u_factor, x_factor in CONDITIONS:
+            system = relaxed(name, u_factor, x_factor)
+            r = rollout(system, LQRController(system), test)
+            per_episode = mauc(normalised_error(r.error_norm), r.steps, r.length, system.spec.dt)
+            lqr[label] = clustered_mean_ci95(per_episode, test.ref_index)
+        trained: dict[str, list[float]] = {}
+        for record in records:
+            if record.system == name and record.preset == "quick":
+                trained.setdefault(record.method, []).append(float(record.summary["mauc_mean"]))
+        rows.append(
+            {
+                "system": name,
+                "lqr": lqr,
+                "trained": {m: (float(np.mean(v)), len(v)) for m, v in sorted(trained.items())},
+            }
+        )
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--runs", default="benchmarks/runs/contraction")
     parser.add_argument("--out", default="benchmarks/results")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    nominal = lander(1.0, 1.0)
+    nominal = make_system("neurallander")
     test, validation = make_bank(nominal, "test"), make_bank(nominal, "validation")
     refs = {name: reference_stats(make_system(name)) for name in REFERENCE_SYSTEMS}
     rows = oracle_rows(test, validation) + run_rows(args.runs, test)
+    lqr = lqr_rows(args.runs)
 
     def pct(values: list[float]) -> str:
         return ", ".join(f"{100 * v:.0f}%" for v in values)
@@ -211,6 +252,27 @@ def main(argv: list[str] | None = None) -> int:
             f"| {r['what']} | {how} | {mean:.3f}{ci_text} | {r['final']:.3f} "
             f"| {r['dpx_behind']:.3f} | {r['dpx_ahead']:.3f} | {100 * r['v_x_at_bound']:.0f}% |"
         )
+    labels = [label for label, _, _ in CONDITIONS]
+    table += [
+        "",
+        "Every system: test MAUC (mean ± 95% CI clustered by reference) of LQR on the true "
+        "model, under the nominal boxes and with U or X (off the positions) widened; beside "
+        "it, the mean test MAUC over seeds of each method trained on the nominal task "
+        "(`quick`; seeds in brackets). LQR is no bound on what a controller can reach (the "
+        "learned policies beat it on PVTOL by 3×, and a wider X lets its linear feedback "
+        "stray further); where widening U alone lowers its score a lot, that box binds.",
+        "",
+        "| system | "
+        + " | ".join(f"true-model LQR, {label}" for label in labels)
+        + " | trained (nominal) |",
+        "|---|" + "---:|" * len(labels) + "---|",
+    ]
+    for row in lqr:
+        cells = " | ".join(
+            f"{row['lqr'][label][0]:.3f} ± {row['lqr'][label][1]:.3f}" for label in labels
+        )
+        trained = ", ".join(f"{m} {v:.3f} ({k})" for m, (v, k) in row["trained"].items())
+        table.append(f"| {row['system']} | {cells} | {trained or '–'} |")
     given = sys.argv[1:] if argv is None else argv
     write_report(
         Path(args.out),
@@ -218,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
         "NeuralLander: what the task lets any controller reach",
         table,
         machine_info(" ".join(["python benchmarks/tracking_floor.py", *given])),
-        {"references": refs, "rows": rows},
+        {"references": refs, "rows": rows, "lqr": lqr},
     )
     print("\n".join(table))
     return 0

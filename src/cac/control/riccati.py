@@ -64,6 +64,8 @@ def lqr_gains(A: Tensor, B: Tensor, Q: Tensor, R: Tensor) -> tuple[Tensor, Tenso
     A, B = A.double(), B.double()
     Q, R = Q.double(), R.double()
     N, n, _ = A.shape
+    if N == 0:
+        return A.new_zeros(0, B.shape[-1], n), A.new_zeros(0, n, n), torch.ones(0, dtype=torch.bool)
     G = B @ torch.linalg.solve(R, B.transpose(-1, -2))
     H = torch.cat(
         (torch.cat((A, -G), -1), torch.cat((-Q.expand(N, n, n), -A.transpose(-1, -2)), -1)), -2

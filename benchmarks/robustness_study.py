@@ -27,6 +27,8 @@ STUDIES = {
     ("pvtol", "disturbance"): "0,0.5,1,2",
     ("pvtol", "param:mass"): "0.8,0.9,1,1.1,1.2",
     ("neurallander", "param:mass"): "0.8,0.9,1,1.1,1.2",
+    ("quadrotor", "disturbance"): "0,0.5,1,2",
+    ("quadrotor", "param:gravity"): "0.9,0.95,1,1.05,1.1",
 }
 """(system, what varies) → levels; ``param:NAME`` scales a physical constant (model mismatch)."""
 

@@ -63,6 +63,51 @@ def test_batched_solve_rejects_only_the_unstabilisable_pairs():
     np.testing.assert_allclose(K[2].numpy(), K_ref, rtol=1e-9)
 
 
+def test_an_undamped_unreachable_mode_is_rejected_by_both_solvers():
+    # ẋ₂ = ω x₃, ẋ₃ = −ω x₂ with B acting on x₁ only: no stabilising solution exists, yet the
+    # closed loop's eigenvalues come out at ±1e-16 in some coordinates.
+    generator = np.random.default_rng(0)
+    for _ in range(50):
+        T, _ = np.linalg.qr(generator.standard_normal((3, 3)))
+        w = generator.uniform(0.1, 10.0)
+        A = T @ np.array([[generator.standard_normal(), 0, 0], [0, 0, w], [0, -w, 0]]) @ T.T
+        B = T[:, :1]
+        _, _, ok = lqr_gains(
+            torch.tensor(A)[None], torch.tensor(B)[None], torch.eye(3), torch.eye(1)
+        )
+        assert not bool(ok[0])
+        with pytest.raises(RiccatiError):
+            lqr_gain(A, B, np.eye(3), np.eye(1))
+
+
+def test_scipy_rescues_a_pair_the_batched_solve_rejects_and_failures_keep_previous(monkeypatch):
+    import cac.control.lqr as lqr_module
+
+    A = torch.stack((-torch.eye(2), torch.eye(2), -2 * torch.eye(2))).double()
+    B = torch.tensor([[1.0], [0.0]]).double().expand(3, 2, 1)
+    real = lqr_module.lqr_gains
+
+    def rejecting_the_first(*args):
+        K, P, ok = real(*args)
+        ok = ok.clone()
+        ok[0] = False
+        return K, P, ok
+
+    monkeypatch.setattr(lqr_module, "lqr_gains", rejecting_the_first)
+    gains = LQRConfig()
+    solver = lqr_module.LQRGains(gains, 2, 1)
+    previous = torch.full((3, 1, 2), 7.0, dtype=torch.float64)
+    K, failed = solver.solve(A, B, previous)
+    # Pair 0: rejected by the batched solve, solved by scipy; pair 1 (ẋ₂ = x₂ unreachable):
+    # fails both and keeps its previous gain; pair 2: the batched gain.
+    K0, _ = lqr_gain(-np.eye(2), np.array([[1.0], [0.0]]), np.eye(2), np.eye(1))
+    K2, _ = lqr_gain(-2 * np.eye(2), np.array([[1.0], [0.0]]), np.eye(2), np.eye(1))
+    np.testing.assert_allclose(K[0].numpy(), K0, rtol=1e-9)
+    assert bool((K[1] == 7.0).all())
+    np.testing.assert_allclose(K[2].numpy(), K2, rtol=1e-9)
+    assert failed.tolist() == [False, True, False] and solver.fallbacks == 1
+
+
 def test_double_integrator_textbook_gain_through_the_controller():
     system = DoubleIntegrator()
     x_ref = torch.tensor([[0.3, -0.2], [1.0, 0.5]], dtype=torch.float64)

@@ -19,6 +19,16 @@ SIGN_TOLERANCE = 1e-12
 """Relative change of the iterate below which the sign function has converged."""
 RESIDUAL_TOLERANCE = 1e-8
 """Relative CARE residual above which a batched solution is not accepted."""
+HURWITZ_MARGIN = 1e-9
+"""A − BK counts as Hurwitz when every eigenvalue's real part is below −margin · (1 + ‖A‖_F):
+a pair without a stabilising solution (an undamped mode B cannot reach) otherwise passes with
+eigenvalues at ±1e-16 and a huge P."""
+
+
+def is_hurwitz(closed: np.ndarray, A: np.ndarray) -> bool:
+    """Every eigenvalue of ``closed`` has real part below −HURWITZ_MARGIN · (1 + ‖A‖_F)."""
+    bound = -HURWITZ_MARGIN * (1.0 + float(np.linalg.norm(A)))
+    return bool((np.linalg.eigvals(closed).real < bound).all())
 
 
 class RiccatiError(ValueError):
@@ -44,8 +54,7 @@ def lqr_gain(
     except (np.linalg.LinAlgError, ValueError) as e:
         raise RiccatiError(f"the Riccati solve failed ({e})") from None
     K = np.linalg.solve(R, B.T @ P)
-    closed = np.linalg.eigvals(A - B @ K)
-    if not (np.isfinite(P).all() and (closed.real < 0).all()):
+    if not (np.isfinite(P).all() and is_hurwitz(A - B @ K, A)):
         raise RiccatiError("no stabilising solution: (A, B) is not stabilisable")
     return K, P
 
@@ -58,8 +67,9 @@ def lqr_gains(A: Tensor, B: Tensor, Q: Tensor, R: Tensor) -> tuple[Tensor, Tenso
     G = BR⁻¹Bᵀ, by Newton's iteration Z ← (cZ + (cZ)⁻¹)/2 with determinant scaling
     c = |det Z|^(−1/2n); the stabilising P then solves [S₁₂; S₂₂ + I] P = −[S₁₁ + I; S₂₁]
     (Roberts; Byers). ``ok`` holds where P is finite, its relative CARE residual is below
-    ``RESIDUAL_TOLERANCE`` and A − BK is Hurwitz; elsewhere (a pair that is not stabilisable,
-    or one too close to it for the iteration) K and P are not to be used.
+    ``RESIDUAL_TOLERANCE`` and A − BK is Hurwitz (by ``HURWITZ_MARGIN``); elsewhere (a pair
+    that is not stabilisable, or one too close to it for the iteration) K and P are not to be
+    used.
     """
     A, B = A.double(), B.double()
     Q, R = Q.double(), R.double()
@@ -71,15 +81,20 @@ def lqr_gains(A: Tensor, B: Tensor, Q: Tensor, R: Tensor) -> tuple[Tensor, Tenso
         (torch.cat((A, -G), -1), torch.cat((-Q.expand(N, n, n), -A.transpose(-1, -2)), -1)), -2
     )
     Z = H
+    active = torch.ones(N, dtype=torch.bool)
     for _ in range(SIGN_ITERATIONS):
-        _, logdet = torch.linalg.slogdet(Z)
+        # Only rows still converging are iterated, so one pair that never converges (an
+        # eigenvalue of H on the imaginary axis) does not make the whole batch run the cap.
+        rows = active.nonzero().flatten()
+        Z_rows = Z[rows]
+        _, logdet = torch.linalg.slogdet(Z_rows)
         c = torch.exp(-logdet / (2 * n))[:, None, None]
-        # A singular iterate (an eigenvalue of H on the imaginary axis) gives inf/NaN rows,
-        # which the checks below reject; the other rows are unaffected.
-        Z_next = 0.5 * (c * Z + torch.linalg.inv_ex(Z).inverse / c)
-        change = (Z_next - Z).flatten(1).norm(dim=1) / Z_next.flatten(1).norm(dim=1)
-        Z = Z_next
-        if not bool((change > SIGN_TOLERANCE).any()):
+        # A singular iterate gives inf/NaN in its own row only, which the checks below reject.
+        Z_next = 0.5 * (c * Z_rows + torch.linalg.inv_ex(Z_rows).inverse / c)
+        change = (Z_next - Z_rows).flatten(1).norm(dim=1) / Z_next.flatten(1).norm(dim=1)
+        Z = Z.index_copy(0, rows, Z_next)
+        active = active.index_copy(0, rows, change > SIGN_TOLERANCE)
+        if not bool(active.any()):
             break
     eye = torch.eye(n, dtype=A.dtype)
     finite = torch.isfinite(Z).flatten(1).all(dim=1)
@@ -94,5 +109,6 @@ def lqr_gains(A: Tensor, B: Tensor, Q: Tensor, R: Tensor) -> tuple[Tensor, Tenso
     ok = finite & torch.isfinite(P).flatten(1).all(dim=1)
     ok &= residual.flatten(1).norm(dim=1) <= RESIDUAL_TOLERANCE * scale
     closed = torch.linalg.eigvals(torch.where(ok[:, None, None], A - B @ K, -eye))
-    ok &= (closed.real < 0).all(dim=1)
+    bound = -HURWITZ_MARGIN * (1.0 + A.flatten(1).norm(dim=1))
+    ok &= (closed.real < bound[:, None]).all(dim=1)
     return K, P, ok

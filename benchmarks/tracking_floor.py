@@ -212,9 +212,6 @@ def main(argv: list[str] | None = None) -> int:
     rows = oracle_rows(test, validation) + run_rows(args.runs, test)
     lqr = lqr_rows(args.runs)
 
-    def pct(values: list[float]) -> str:
-        return ", ".join(f"{100 * v:.0f}%" for v in values)
-
     def shares(values: dict[str, float]) -> str:
         held = [f"{name} {100 * v:.0f}%" for name, v in values.items() if v >= 0.01]
         return ", ".join(held) or "none"

@@ -21,17 +21,22 @@ variants:
   what a controller that sees only today's (x*ₖ, u*ₖ), as the policies do, can predict.
 
 The optimiser is local, so its score is an upper bound on the best such controller's, not the
-optimum. Horizon, iterations and step size are chosen per system and variant on the
+optimum: below the trained methods it proves the task leaves room, above them it proves nothing.
+On 2026-12-17 it beat them on the Quadrotor (with preview), matched PPO on the Car and diverged
+on PVTOL (Adam overshoots on the chain from rotor thrusts through φ to p_x;
+``results/mpc_floor.md``). Horizon and step size are chosen per system and variant on the
 **validation** bank (20 × 5) from a small grid; the table gives the test-bank score (100 × 10,
 mean ± 95% CI clustered by reference) beside the mean test MAUC of every method trained
 (`quick`) under ``--runs`` and of LQR/SD-LQR under ``--baselines``.
-Writes ``OUT/mpc_floor.{md,json}``.
+Writes ``OUT/mpc_floor.{md,json}``; rows of an existing ``mpc_floor.json`` for the systems and
+variants not run this time are kept, each with the command that made it.
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
+import json
 import sys
 import time
 from pathlib import Path
@@ -195,6 +200,16 @@ def trained_means(roots: list[str]) -> dict[str, dict[str, tuple[float, int]]]:
     }
 
 
+def kept_rows(path: Path, new: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The rows of an earlier ``mpc_floor.json`` at ``path`` whose (system, variant) ``new``
+    does not recompute."""
+    if not path.is_file():
+        return []
+    done = {(r["system"], r["variant"]) for r in new}
+    earlier = json.loads(path.read_text())["results"]["rows"]
+    return [r for r in earlier if (r["system"], r["variant"]) not in done]
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--systems", default=",".join(SYSTEMS))
@@ -217,6 +232,12 @@ def main(argv: list[str] | None = None) -> int:
         for name in args.systems.split(",")
         for variant in variants
     ]
+    given = sys.argv[1:] if argv is None else argv
+    command = " ".join(["python benchmarks/mpc_floor.py", *given])
+    for row in rows:
+        row["command"] = command
+    rows = kept_rows(Path(args.out) / "mpc_floor.json", rows) + rows
+    rows.sort(key=lambda r: SYSTEMS.index(r["system"]) if r["system"] in SYSTEMS else 99)
     trained = trained_means([args.runs, args.baselines])
     table = [
         "Test bank (100 × 10), `quick` budgets for the trained methods. Oracle: MPC on the "
@@ -236,13 +257,12 @@ def main(argv: list[str] | None = None) -> int:
             f"| {r['chosen']['step_size']:g} | {mean:.3f} ± {ci:.3f} | {r['test_seconds']:.0f} "
             f"| {beside} |"
         )
-    given = sys.argv[1:] if argv is None else argv
     write_report(
         Path(args.out),
         "mpc_floor",
         "What a controller that knows the true model reaches: an MPC oracle per system",
         table,
-        machine_info(" ".join(["python benchmarks/mpc_floor.py", *given])),
+        machine_info(command),
         {"rows": rows, "trained": trained},
     )
     print("\n".join(table))

@@ -173,9 +173,12 @@ def _config_only_run(path, system="car", seed=0, preset="smoke", total_steps=300
     """A run directory holding only its config: enough for what runs before any evaluation."""
     import json
 
+    from cac.algos.config import json_ready, to_dict
+    from cac.algos.presets import preset_config
+
     path.mkdir(parents=True)
-    config = {"system": system, "algo": "ppo", "seed": seed, "preset": preset}
-    (path / "config.json").write_text(json.dumps({**config, "total_steps": total_steps}))
+    config = preset_config("ppo", system, preset, seed, total_steps=total_steps)
+    (path / "config.json").write_text(json.dumps(json_ready(to_dict(config))))
     return str(path)
 
 

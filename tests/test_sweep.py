@@ -9,7 +9,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from cac.algos.config import json_ready, to_dict
 from cac.algos.methods import method_of
+from cac.algos.presets import preset_config
 from cac.cli import main
 from cac.experiments.report import (
     bootstrap_ci,
@@ -19,6 +21,8 @@ from cac.experiments.report import (
 )
 from cac.experiments.sweep import Job, SweepProgress, plan, run_sweep
 from cac.runs import find_runs
+
+GAE = "ppo.gae_lambda"
 
 
 def _tiny(tmp_path):
@@ -158,19 +162,25 @@ def test_identity_penalty_method_needs_a_preset_with_a_penalty(tmp_path):
 
 
 def _fake_run(
-    root, method, system, seed, mauc, ms, entropy=True, preset="quick", total_steps=1000, name=None
+    root,
+    method,
+    system,
+    seed,
+    mauc,
+    ms,
+    entropy=True,
+    preset="quick",
+    total_steps=1000,
+    name=None,
+    **overrides,
 ):
+    """A finished run of ``preset`` (plus dotted ``overrides``) as a training run writes it."""
     run = root / (name or f"{system}-{method}-{seed}")
     (run / "test").mkdir(parents=True)
-    config = {
-        "system": system,
-        "algo": "cac" if method.startswith("cac") else method,
-        "seed": seed,
-        "preset": preset,
-        "total_steps": total_steps,
-        "cac": {"cmg_entropy": entropy},
-    }
-    (run / "config.json").write_text(json.dumps(config))
+    algo = "cac" if method.startswith("cac") else method
+    settings = {"total_steps": total_steps, "cac.cmg_entropy": entropy, **overrides}
+    config = to_dict(preset_config(algo, system, preset, seed, **settings))
+    (run / "config.json").write_text(json.dumps(json_ready(config)))
     summary = {"mauc_mean": mauc, "inference_ms": ms, "env_steps": 1000}
     (run / "summary.json").write_text(json.dumps(summary))
     episodes = pd.DataFrame({"episode": [0], "reference": [0], "initial_error": [0]})
@@ -247,6 +257,38 @@ def test_report_keeps_presets_and_budgets_apart(tmp_path):
     assert "ppo on car (smoke, 3,000 steps; quick, 1,000 steps; quick, 2,000 steps)" in readme
     curves = pd.read_csv(tmp_path / "report" / "figure2_curves.csv")
     assert set(zip(curves["preset"], curves["total_steps"], strict=True)) == set(rows)
+
+
+def test_report_keeps_a_variant_of_a_method_apart(tmp_path):
+    """Runs of one method with other hyper-parameters are another row, labelled with the fields
+    they change, and the same seed in both is not a seed counted twice."""
+    runs = tmp_path / "runs"
+    for seed, value in enumerate([1.0, 3.0]):
+        _fake_run(runs, "ppo", "car", seed, value, 0.05)
+        _fake_run(runs, "ppo", "car", seed, 2 * value, 0.05, name=f"gae{seed}", **{GAE: 0.9})
+    # Neither a field PPO never reads nor the thread count makes a variant.
+    _fake_run(runs, "ppo", "car", 2, 5.0, 0.05, **{"cac.cmg_steps": 3, "threads": 2})
+    table = table1(find_runs(runs)[0]).set_index("method")
+    assert list(table.index) == ["ppo", f"ppo [{GAE}=0.9]"]
+    assert (table.loc["ppo", "seeds"], table.loc["ppo", "mauc_mean"]) == (3, 3.0)
+    assert table.loc[f"ppo [{GAE}=0.9]", "mauc_mean"] == 4.0
+    assert pd.isna(table.loc[f"ppo [{GAE}=0.9]", "paper_mauc"])  # not the paper's PPO
+    build_report(runs, tmp_path / "report")
+    md = (tmp_path / "report" / "table1.md").read_text()
+    assert f"| ppo [{GAE}=0.9] | car | quick | 1,000 | 2 | 4.00 ±" in md
+    curves = pd.read_csv(tmp_path / "report" / "figure2_curves.csv")
+    assert set(curves["method"]) == {"ppo", f"ppo [{GAE}=0.9]"}
+
+
+def test_variant_names_what_a_run_changes_from_its_preset():
+    from cac.runs import variant_of
+
+    assert variant_of(preset_config("cac", "pvtol", "quick", 3)) == ""
+    fixed = preset_config("cac-fixed-metric", "car", "smoke", 0, **{"cac.metric_scale": 1.0})
+    assert variant_of(fixed) == "cac.metric_scale=1.0"
+    cac = preset_config("cac", "car", "quick", 0, **{"cac.cmg_entropy": False, GAE: 0.5})
+    # The no-entropy ablation is a method of its own, not a variant of CAC.
+    assert (method_of(cac), variant_of(cac)) == ("cac-no-entropy", f"{GAE}=0.5")
 
 
 def test_report_counts_a_run_without_its_step_table_in_table1_only(tmp_path):

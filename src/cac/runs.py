@@ -7,14 +7,16 @@ named in :mod:`cac.rundir`.
 
 from __future__ import annotations
 
+import json
 import re
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cac.algos.config import TrainConfig, from_dict
-from cac.algos.methods import method_of
+from cac.algos.config import TrainConfig, from_dict, replace, to_dict
+from cac.algos.methods import METHODS, method_of
+from cac.algos.presets import PRESETS, preset_config
 from cac.algos.registry import algorithm_class
 from cac.eval.banks import make_bank
 from cac.eval.controllers import Controller
@@ -87,13 +89,56 @@ def evaluate_run(
     return summary
 
 
+UNSCORED = ("total_steps", "threads", "checkpoint_every")
+"""Fields that do not make a run another variant of its method: the budget is a column of its
+own, and the thread count and checkpoint spacing leave the numbers as they are."""
+
+
+def _leaves(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested config dict as {dotted path: value}."""
+    flat: dict[str, Any] = {}
+    for key, value in data.items():
+        if isinstance(value, dict):
+            flat.update(_leaves(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def variant_of(config: TrainConfig) -> str:
+    """Where a run departs from its method at its preset: the fields the method reads that
+    differ, as ``key=value`` in the form ``--set`` takes (``"ppo.gae_lambda=0.9"``); ``""``
+    for a run of the preset itself. A preset changed since the run was trained shows here
+    too: the run is then not today's preset."""
+    algo, overrides = METHODS.get(method_of(config), (config.algo, {}))
+    if config.preset in PRESETS:
+        base = preset_config(algo, config.system, config.preset, config.seed, **overrides)
+    else:
+        built = TrainConfig(system=config.system, algo=algo, preset=config.preset, seed=config.seed)
+        base = replace(built, overrides)
+    used = algorithm_class(config.algo).used_config
+    run, preset = _leaves(used(to_dict(config))), _leaves(used(to_dict(base)))
+    changed = sorted(
+        k for k in set(run) | set(preset) if k not in UNSCORED and run.get(k) != preset.get(k)
+    )
+    return ", ".join(f"{k}={json.dumps(run.get(k))}" for k in changed)
+
+
+def run_label(config: TrainConfig) -> str:
+    """The method of a run as tables name it: ``ppo``, or ``ppo [ppo.gae_lambda=0.9]`` for a
+    variant (:func:`variant_of`), which is another row, never pooled with the preset's runs."""
+    variant = variant_of(config)
+    return method_of(config) + (f" [{variant}]" if variant else "")
+
+
 RunIdentity = tuple[str, str, int, str, int]
-"""(system, method, seed, preset, total_steps): two runs of one identity are one seed twice."""
+"""(system, method label, seed, preset, total_steps): two runs of one identity are one seed
+twice."""
 
 
 def run_identity(config: TrainConfig) -> RunIdentity:
-    """The identity of the run trained with ``config``."""
-    return (config.system, method_of(config), config.seed, config.preset, config.total_steps)
+    """The identity of the run trained with ``config``; the method carries its variant."""
+    return (config.system, run_label(config), config.seed, config.preset, config.total_steps)
 
 
 def refuse_duplicates(runs: Iterable[tuple[str | Path, TrainConfig]]) -> None:
@@ -135,7 +180,8 @@ class RunRecord:
 
     @property
     def method(self) -> str:
-        return method_of(self.config)
+        """The method with its variant, if any (:func:`run_label`)."""
+        return run_label(self.config)
 
     @property
     def seed(self) -> int:

@@ -4,7 +4,8 @@ The report reads only each run's ``config.json``, ``summary.json`` and ``test/``
 can be rebuilt at any time and from runs made on other machines.
 
 A row of the table pools the seeds of one (method, system, preset, budget) and nothing more:
-runs of the same method and system with another preset or another ``total_steps`` are another
+runs of the same method and system with another preset, another ``total_steps`` or other
+hyper-parameters (a variant, :func:`cac.runs.variant_of`: ``ppo [ppo.clip=0.1]``) are another
 row, and Figures 2 and 6 draw one curve per row. Two runs of one (system, method, seed, preset,
 budget) are refused rather than pooled, since the mean would count that seed twice; robustness
 and sim-to-real refuse them through the same :func:`cac.runs.refuse_duplicates`.
@@ -73,10 +74,21 @@ def _rank(value: str, order: tuple[str, ...]) -> tuple[int, str]:
     return (order.index(value), "") if value in order else (len(order), value)
 
 
+def _base(method: str) -> str:
+    """The method of a row's label without its variant: ``ppo [ppo.clip=0.1]`` → ``ppo``."""
+    return method.split(" [", 1)[0]
+
+
 def _row_key(key: tuple[Any, ...]) -> tuple[Any, ...]:
-    """Sort key of a (method, system, preset, total_steps) row."""
+    """Sort key of a (method, system, preset, total_steps) row: a variant after its method."""
     method, system, preset, steps = key
-    return (_rank(method, METHOD_ORDER), _rank(system, SYSTEM_ORDER), _rank(preset, PRESETS), steps)
+    return (
+        _rank(_base(method), METHOD_ORDER),
+        method,
+        _rank(system, SYSTEM_ORDER),
+        _rank(preset, PRESETS),
+        steps,
+    )
 
 
 def _rows(frame: pd.DataFrame) -> list[tuple[tuple[Any, ...], pd.DataFrame]]:
@@ -208,16 +220,17 @@ def error_curves(runs: list[RunRecord]) -> pd.DataFrame:
 def _curve_styles(keys: list[tuple[Any, ...]]) -> dict[tuple[Any, ...], tuple[str, str]]:
     """(label, line style) of each (method, system, preset, total_steps) row in one panel.
 
-    A method with one row in the panel is labelled by its name alone; one with several is
-    labelled with the preset and budget of each, in its colour but another line style.
+    A method's rows (its variants, its presets and budgets) share its colour, each in another
+    line style; the label adds the preset and budget where the method has more than one.
     """
     styles = {}
-    for method in dict.fromkeys(k[0] for k in keys):
-        own = [k for k in keys if k[0] == method]
+    for method in dict.fromkeys(_base(k[0]) for k in keys):
+        own = [k for k in keys if _base(k[0]) == method]
+        budgets = {(k[2], k[3]) for k in own}
         for i, key in enumerate(own):
-            base = "--" if method == "cac-no-entropy" else "-"
-            style = base if i == 0 else (":", "-.")[(i - 1) % 2]
-            label = method if len(own) == 1 else f"{method} ({key[2]}, {key[3]:,} steps)"
+            line = "--" if method == "cac-no-entropy" else "-"
+            style = line if i == 0 else (":", "-.")[(i - 1) % 2]
+            label = key[0] if len(budgets) == 1 else f"{key[0]} ({key[2]}, {key[3]:,} steps)"
             styles[key] = (label, style)
     return styles
 
@@ -236,7 +249,7 @@ def figure2(curves: pd.DataFrame, out: Path) -> list[Path]:
             stats = m.groupby("time")["norm_error"].agg(["mean", "std", "count"]).reset_index()
             half = 1.96 * stats["std"].fillna(0) / np.sqrt(stats["count"])
             label, style = styles[key]
-            colour = COLOURS.get(key[0], "C7")
+            colour = COLOURS.get(_base(key[0]), "C7")
             ax.plot(stats["time"], stats["mean"], style, color=colour, label=label)
             ax.fill_between(
                 stats["time"], stats["mean"] - half, stats["mean"] + half, alpha=0.2, color=colour
@@ -282,7 +295,7 @@ def figure6(runs: list[RunRecord], out: Path) -> list[Path]:
                 steps[f"x_{a}"],
                 steps[f"x_{b}"],
                 style,
-                color=COLOURS.get(r.method, "C7"),
+                color=COLOURS.get(_base(r.method), "C7"),
                 label=f"{label} (seed {r.seed})",
             )
         ax.set_title(system)
@@ -299,7 +312,9 @@ def pooling_markdown(table: pd.DataFrame) -> str:
     pairs were split into several rows."""
     lines = [
         "Rows are per (method, system, preset, budget): each pools the seeds below and nothing "
-        "else, and two runs of one (system, method, seed, preset, budget) are refused. "
+        "else, and two runs of one (system, method, seed, preset, budget) are refused. A method "
+        "in brackets, `ppo [ppo.clip=0.1]`, is a variant: the fields where its runs depart "
+        "from the preset. "
         "Env-steps: simulated steps of a run (every step counted, model data included), the "
         "largest of the row.",
         "",

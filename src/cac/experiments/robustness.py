@@ -11,11 +11,10 @@ from typing import Any
 
 import pandas as pd
 
-from cac.algos.methods import method_of
 from cac.eval.metrics import mean_ci95
 from cac.eval.perturb import parse_perturbation
 from cac.io import atomic_write, write_text
-from cac.runs import evaluate_run, load_run_config, refuse_duplicates
+from cac.runs import evaluate_run, load_run_config, refuse_duplicates, run_label
 
 ROW = ["system", "method", "preset", "total_steps"]
 """What one row of the table holds fixed; it pools the seeds of its runs and nothing else."""
@@ -48,7 +47,7 @@ def robustness_sweep(
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for run, config in zip(runs, configs, strict=True):
-        method = method_of(config)
+        method = run_label(config)
         for level in levels:
             spec = _spec(vary, level, base)
             summary = evaluate_run(run, "test", perturbation=parse_perturbation(spec))

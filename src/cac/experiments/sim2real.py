@@ -17,13 +17,12 @@ import numpy as np
 import pandas as pd
 import torch
 
-from cac.algos.methods import method_of
 from cac.eval.banks import EvalBank
 from cac.eval.harness import evaluate
 from cac.eval.metrics import mean_ci95
 from cac.eval.perturb import Perturbation, perturb
 from cac.io import atomic_write, write_text
-from cac.runs import load_controller, load_run_config, refuse_duplicates
+from cac.runs import load_controller, load_run_config, refuse_duplicates, run_label
 from cac.sim.references import pattern_references
 from cac.systems import make_system
 
@@ -81,7 +80,7 @@ def sim_to_real(
     rows: list[dict[str, Any]] = []
     trajectories: dict[str, Any] = {}
     for run, config in zip(runs, configs, strict=True):
-        method = method_of(config)
+        method = run_label(config)
         for draw in [-1, *range(draws)]:
             perturbation = Perturbation() if draw < 0 else real_robot(draw, seed)
             plant, controller = perturb(system, load_controller(run, config), perturbation)

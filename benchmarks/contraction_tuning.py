@@ -150,19 +150,27 @@ _BASELINE_KNOBS: dict[str, dict[str, Any]] = {
     "gamma0.995": {"ppo.gamma": 0.995},
 }
 BASELINES: dict[str, tuple[str, dict[str, Any]]] = {
+    "ppo": ("ppo", {}),
     **{f"ppo-{name}": ("ppo", knob) for name, knob in _BASELINE_KNOBS.items()},
+    "fixed": ("cac-fixed-metric", {}),
     "fixed-s1": ("cac-fixed-metric", {"cac.metric_scale": 1.0}),
     "fixed-s25": ("cac-fixed-metric", {"cac.metric_scale": 25.0}),
     **{
         f"fixed-{name}": ("cac-fixed-metric", knob)
         for name, knob in list(_BASELINE_KNOBS.items())[:5]
     },
+    "cac": ("cac", {}),
+    "cac-gae0.9": ("cac", {"ppo.gae_lambda": 0.9}),
 }
 """The baselines' answer to the certificate study's 7 CAC configurations: 7 for PPO and 7 for
-the fixed metric, each one change from today's ``quick`` preset (whose own scores are the
-10-seed table's). PPO's: the entropy bonus off, the clip range, GAE's λ, the initial policy std,
-twice the epochs, a longer horizon. The fixed metric's: its scale s (the one knob it has of its
-own) at 1 and 25, and the first five of PPO's."""
+the fixed metric, each one change from today's ``quick`` preset (``ppo`` and ``fixed``, whose
+runs are the 10-seed table's seeds, copied in). PPO's: the entropy bonus off, the clip range,
+GAE's λ, the initial policy std, twice the epochs, a longer horizon. The fixed metric's: its
+scale s (the one knob it has of its own) at 1 and 25, and the first five of PPO's. With the
+Car's reward form (the distance, 1/(1 + √(s·‖δx‖²))) s = 1 is PPO's reward, and its runs
+reproduce PPO's to the bit: the two methods differ in s alone. Then CAC (the 10-seed table's
+seeds) against CAC with the change that won for both baselines, GAE's λ = 0.9: whether the
+baselines' tuning is a gain of theirs or one any method of the shared PPO core would take."""
 
 CONDITION: dict[str, tuple[str, dict[str, Any]]] = {
     "cac": ("cac", {}),

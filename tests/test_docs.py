@@ -78,7 +78,13 @@ def test_own_robot_page_check_runs(examples, tmp_path, monkeypatch):
     (block,) = _python_blocks("own-robot.md", "Check it")
     exec(compile(block, "docs/own-robot.md", "exec"), {})
     written = sorted(p.name for p in (tmp_path / "eval" / "hovercraft").iterdir())
-    assert written == ["episodes.csv", "steps.csv", "tracking.png"]
+    assert written == [
+        "curve.csv",
+        "episodes.csv",
+        "steps.csv",
+        "tracking.png",
+        "trajectory.csv",
+    ]
 
 
 def test_car_feedback_tracks_far_better_than_open_loop(examples):

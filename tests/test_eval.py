@@ -3,7 +3,7 @@ import torch
 
 from cac.eval.banks import bank_seed, make_bank
 from cac.eval.controllers import OpenLoop, make_controller
-from cac.eval.harness import evaluate, rollout
+from cac.eval.harness import error_curve, evaluate, example_episode, rollout
 from cac.eval.metrics import mauc
 from cac.eval.timing import inference_time_ms
 from cac.sim.tracking import MAX_SEED, Observation
@@ -49,6 +49,17 @@ def test_evaluation_tables_and_mauc(system):
     assert row[f"xref_{name}"] == pytest.approx(float(r.x_ref[1, 2, 0]))
     assert bool((ep["steps"] <= ep["length"]).all())
     assert bool((ep.loc[~ep["terminated"], "steps"] == ep.loc[~ep["terminated"], "length"]).all())
+    # Figure 2's curve: at step k, the mean over the episodes still running at k.
+    curve = error_curve(result.steps).set_index("step")
+    norm = r.error_norm / r.error_norm[:, :1]
+    for k in (0, 1, int(r.steps.max())):
+        alive = r.steps >= k
+        assert curve.loc[k, "episodes"] == int(alive.sum())
+        assert curve.loc[k, "norm_error"] == pytest.approx(float(norm[alive, k].mean()))
+        assert curve.loc[k, "time"] == pytest.approx(k * system.dt)
+    # Figure 6's episode: reference 0 at initial error 0, every step of it.
+    example = example_episode(result)
+    assert set(example["episode"]) == {0} and len(example) == int(r.steps[0]) + 1
 
 
 def test_zero_feedback_from_the_reference_start_tracks_exactly(system):
@@ -148,6 +159,8 @@ def test_eval_command_writes_its_own_folder_beside_the_training_one(tmp_path, ca
     assert {p.name for p in out.iterdir()} == {
         "episodes.csv",
         "steps.csv",
+        "curve.csv",
+        "trajectory.csv",
         "tracking.png",
         "summary.json",
     }
@@ -167,3 +180,28 @@ def test_eval_command_writes_its_own_folder_beside_the_training_one(tmp_path, ca
     assert digest(out) == nominal  # a perturbed evaluation has its own folder
     runs, unfinished = find_runs(tmp_path)
     assert [r.path for r in runs] == [run] and unfinished == []
+
+
+def test_report_completes_the_figure_tables_of_an_older_run(tmp_path):
+    """A run scored before test/ held curve.csv and trajectory.csv gets the same bytes from
+    ``cac report --complete``; a recorded evaluation the controller does not repeat is refused."""
+    import pandas as pd
+
+    from cac.cli import main
+    from cac.runs import complete_figure_tables, has_figure_tables
+
+    run = tmp_path / "run"
+    argv = ["train", "--system", "car", "--algo", "ppo", "--preset", "smoke", "--out", str(run)]
+    assert main([*argv, "--set", "ppo.epochs=1", "--json"]) == 0
+    written = {name: (run / "test" / name).read_bytes() for name in ("curve.csv", "trajectory.csv")}
+    for name in written:
+        (run / "test" / name).unlink()
+    assert not has_figure_tables(run)
+    assert main(["report", str(run), "--out", str(tmp_path / "report"), "--complete"]) == 0
+    assert {name: (run / "test" / name).read_bytes() for name in written} == written
+    assert (tmp_path / "report" / "figure2_tracking_error.png").is_file()
+    episodes = pd.read_csv(run / "test" / "episodes.csv")
+    episodes.loc[3, "mauc"] *= 1.001
+    episodes.to_csv(run / "test" / "episodes.csv", index=False)
+    with pytest.raises(ValueError, match=r"differs from .* by up to 9\.99e-04"):
+        complete_figure_tables(run)

@@ -13,6 +13,7 @@ from cac.algos.config import json_ready, to_dict
 from cac.algos.methods import method_of
 from cac.algos.presets import preset_config
 from cac.cli import main
+from cac.eval.harness import CURVE_TABLE, TRAJECTORY_TABLE, error_curve
 from cac.experiments.report import (
     bootstrap_ci,
     build_report,
@@ -198,6 +199,8 @@ def _fake_run(
         }
     )
     steps.to_csv(run / "test" / "steps.csv", index=False)
+    error_curve(steps).to_csv(run / "test" / CURVE_TABLE, index=False)
+    steps.to_csv(run / "test" / TRAJECTORY_TABLE, index=False)
 
 
 def test_report_numbers_equal_a_hand_computation(tmp_path):
@@ -291,25 +294,26 @@ def test_variant_names_what_a_run_changes_from_its_preset():
     assert (method_of(cac), variant_of(cac)) == ("cac-no-entropy", f"{GAE}=0.5")
 
 
-def test_report_counts_a_run_without_its_step_table_in_table1_only(tmp_path):
-    """A run kept without test/steps.csv (as the benchmark runs in git are) is in Table 1 and
-    left out of the figures, named; with no steps at all the figures are not drawn."""
+def test_report_counts_a_run_without_its_figure_tables_in_table1_only(tmp_path):
+    """A run scored before test/ held curve.csv and trajectory.csv is in Table 1 and left out
+    of the figures, named; with none of them the figures are not drawn."""
     runs = tmp_path / "runs"
     for seed, value in enumerate([1.0, 3.0]):
         _fake_run(runs, "ppo", "car", seed, value, 0.05)
-    stepless = next(runs.glob("*-1"))
-    (stepless / "test" / "steps.csv").unlink()
+    older = next(runs.glob("*-1"))
+    (older / "test" / CURVE_TABLE).unlink()
     built = build_report(runs, tmp_path / "report")
     assert (
         "| ppo | car | quick | 1,000 | 2 | 2.00 ±"
         in (tmp_path / "report" / "table1.md").read_text()
     )
-    assert built["left_out_of_figures"] == [str(stepless)]
+    assert built["left_out_of_figures"] == [str(older)]
     curves = pd.read_csv(tmp_path / "report" / "figure2_curves.csv")
     assert set(curves["seed"]) == {0}
     readme = (tmp_path / "report" / "README.md").read_text()
-    assert "1 of them lack `test/steps.csv`" in readme and "100 references × 10" in readme
-    (next(runs.glob("*-0")) / "test" / "steps.csv").unlink()
+    assert "1 of them lack `test/curve.csv`" in readme and "100 references × 10" in readme
+    assert "`cac report --complete`" in readme
+    (next(runs.glob("*-0")) / "test" / TRAJECTORY_TABLE).unlink()
     built = build_report(runs, tmp_path / "bare")
     assert len(built["left_out_of_figures"]) == 2
     assert not (tmp_path / "bare" / "figure2_tracking_error.png").exists()

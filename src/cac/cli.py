@@ -329,7 +329,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _print_written(out: Path) -> None:
-    names = ("episodes.csv", "steps.csv", "tracking.png", "summary.json")
+    names = (
+        "episodes.csv",
+        "steps.csv",
+        "curve.csv",
+        "trajectory.csv",
+        "tracking.png",
+        "summary.json",
+    )
     print("wrote " + ", ".join(str(out / name) for name in names))
 
 
@@ -441,7 +448,7 @@ def cmd_sim2real(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from cac.experiments.report import build_report
 
-    result = build_report(args.runs, args.out)
+    result = build_report(args.runs, args.out, args.complete, progress=not args.json)
     if args.json:
         _print_json(result)
     else:
@@ -770,6 +777,12 @@ def build_parser() -> argparse.ArgumentParser:
         "runs", nargs="+", help="sweep directories (or any directories holding runs), pooled"
     )
     p.add_argument("--out", required=True, help="report directory")
+    p.add_argument(
+        "--complete",
+        action="store_true",
+        help="first write the figures' tables (test/curve.csv, test/trajectory.csv) of runs "
+        "scored before they existed, from a re-evaluation checked against test/episodes.csv",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_report)
     return parser

@@ -20,10 +20,11 @@ from cac.algos.presets import PRESETS, preset_config
 from cac.algos.registry import algorithm_class
 from cac.eval.banks import make_bank
 from cac.eval.controllers import Controller
+from cac.eval.harness import CURVE_TABLE, TRAJECTORY_TABLE, evaluate, save_figure_tables
 from cac.eval.perturb import Perturbation
 from cac.eval.scoring import score
 from cac.io import write_json
-from cac.rundir import RunPaths, read_json
+from cac.rundir import RunLock, RunPaths, read_json
 from cac.systems import make_system
 
 
@@ -87,6 +88,58 @@ def evaluate_run(
         summary["out"] = str(out)
         write_json(out / "summary.json", summary)
     return summary
+
+
+def has_figure_tables(run_dir: str | Path) -> bool:
+    """Whether the run's ``test/`` holds the tables a report draws its figures from."""
+    test = RunPaths.of(run_dir).evaluation("test")
+    return (test / CURVE_TABLE).is_file() and (test / TRAJECTORY_TABLE).is_file()
+
+
+FIGURE_TABLE_RTOL = 1e-6
+"""How far a re-evaluated episode's MAUC may lie from the one training recorded: the same
+policy on the same bank repeats it to the bit on one machine, and to rounding on another CPU's
+vector kernels; anything larger means the run is not the one that was scored."""
+
+
+def complete_figure_tables(run_dir: str | Path) -> float:
+    """Write the figures' tables into the ``test/`` of a run scored before they existed.
+
+    The run's selected controller is evaluated on the test bank again, holding the run's lock,
+    and the tables are written only if every episode's MAUC repeats ``test/episodes.csv`` (to
+    :data:`FIGURE_TABLE_RTOL`); nothing that training wrote is changed. Returns the largest
+    relative difference seen.
+    """
+    import numpy as np
+    import pandas as pd
+
+    run = RunPaths.of(run_dir)
+    recorded_path = run.evaluation("test") / "episodes.csv"
+    if not recorded_path.is_file():
+        raise FileNotFoundError(f"{run_dir} has no test evaluation ({recorded_path} is missing)")
+    lock = RunLock(run_dir).acquire()
+    try:
+        config = load_run_config(run_dir)
+        system = make_system(config.system)
+        result = evaluate(system, load_controller(run_dir, config), make_bank(system, "test"))
+        recorded = pd.read_csv(recorded_path)["mauc"].to_numpy()
+        again = result.episodes["mauc"].to_numpy()
+        if recorded.shape != again.shape:
+            raise ValueError(
+                f"{recorded_path} has {recorded.size} episodes, today's test bank {again.size}: "
+                "the run was scored on another bank"
+            )
+        gap = float(np.max(np.abs(again - recorded) / np.maximum(np.abs(recorded), 1e-12)))
+        if gap > FIGURE_TABLE_RTOL:
+            raise ValueError(
+                f"{run_dir}: the re-evaluated test MAUC differs from {recorded_path} by up to "
+                f"{gap:.2e} (relative): not the controller that was scored; figure tables not "
+                "written"
+            )
+        save_figure_tables(run.evaluation("test"), result)
+    finally:
+        lock.release()
+    return gap
 
 
 UNSCORED = ("total_steps", "threads", "checkpoint_every")

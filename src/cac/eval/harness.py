@@ -154,17 +154,54 @@ STEP_TABLE_REFERENCES = 10
 """``steps.csv`` holds the episodes of the first 10 references of a bank: every step of the
 1000-episode test bank would be tens of MB a run, and the figures need only these."""
 
+CURVE_TABLE = "curve.csv"
+"""Mean normalised error at each step over every episode of the bank (Figure 2), a few kB."""
+
+TRAJECTORY_TABLE = "trajectory.csv"
+"""Every step of the episode at reference 0 and initial error 0 (Figure 6), tens of kB: with
+:data:`CURVE_TABLE`, what a report draws, small enough to keep with the run in git."""
+
+
+def error_curve(steps: pd.DataFrame) -> pd.DataFrame:
+    """Mean normalised error over the episodes alive at each step of a step table: columns
+    ``step``, ``time``, ``norm_error`` and ``episodes`` (how many were alive)."""
+    return steps.groupby("step", as_index=False).agg(
+        time=("time", "first"),
+        norm_error=("norm_error", "mean"),
+        episodes=("episode", "size"),
+    )
+
+
+def example_episode(result: Evaluation) -> pd.DataFrame:
+    """The step table of ``result``'s episode at reference 0 and initial error 0."""
+    ep = result.episodes
+    first = ep[(ep["reference"] == 0) & (ep["initial_error"] == 0)]["episode"]
+    if first.empty:
+        raise ValueError("the bank has no episode at reference 0 and initial error 0")
+    return result.steps[result.steps["episode"] == int(first.iloc[0])].reset_index(drop=True)
+
+
+def save_figure_tables(out: str | Path, result: Evaluation) -> Path:
+    """Write :data:`CURVE_TABLE` and :data:`TRAJECTORY_TABLE` of ``result`` to ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    curve, trajectory = error_curve(result.steps), example_episode(result)
+    atomic_write(out / CURVE_TABLE, lambda p: curve.to_csv(p, index=False))
+    atomic_write(out / TRAJECTORY_TABLE, lambda p: trajectory.to_csv(p, index=False))
+    return out
+
 
 def save_evaluation(out: str | Path, result: Evaluation) -> Path:
-    """Write ``episodes.csv`` (every episode) and ``steps.csv`` (every step of the episodes of
-    the first :data:`STEP_TABLE_REFERENCES` references) of ``result`` to ``out`` atomically."""
+    """Write ``episodes.csv`` (every episode), ``steps.csv`` (every step of the episodes of
+    the first :data:`STEP_TABLE_REFERENCES` references) and the figures' tables
+    (:func:`save_figure_tables`) of ``result`` to ``out`` atomically."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     shown = result.episodes["episode"][result.episodes["reference"] < STEP_TABLE_REFERENCES]
     steps = result.steps[result.steps["episode"].isin(shown)]
     atomic_write(out / "episodes.csv", lambda p: result.episodes.to_csv(p, index=False))
     atomic_write(out / "steps.csv", lambda p: steps.to_csv(p, index=False))
-    return out
+    return save_figure_tables(out, result)
 
 
 def _step_table(system: ControlAffineSystem, r: Rollout, norm_err: Tensor) -> pd.DataFrame:

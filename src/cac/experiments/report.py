@@ -1,7 +1,9 @@
 """Table 1 and Figures 2 and 6 of the paper from run directories, and nothing else.
 
 The report reads only each run's ``config.json``, ``summary.json`` and ``test/`` tables, so it
-can be rebuilt at any time and from runs made on other machines.
+can be rebuilt at any time and from runs made on other machines. The figures need two small
+tables of ``test/`` that runs scored before them lack; ``complete`` writes them first from a
+re-evaluation checked against the run's recorded episodes.
 
 A row of the table pools the seeds of one (method, system, preset, budget) and nothing more:
 runs of the same method and system with another preset, another ``total_steps`` or other
@@ -20,12 +22,20 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from tqdm.auto import tqdm
 
 from cac.algos.presets import PRESETS
+from cac.eval.harness import CURVE_TABLE, TRAJECTORY_TABLE
 from cac.eval.metrics import mean_ci95
 from cac.experiments.published import TABLE1, published_cell
 from cac.io import atomic_write, write_text
-from cac.runs import RunRecord, find_runs, refuse_duplicates
+from cac.runs import (
+    RunRecord,
+    complete_figure_tables,
+    find_runs,
+    has_figure_tables,
+    refuse_duplicates,
+)
 
 METHOD_ORDER = (
     "cac",
@@ -202,14 +212,12 @@ def table_latex(table: pd.DataFrame) -> str:
 
 
 def error_curves(runs: list[RunRecord]) -> pd.DataFrame:
-    """Mean normalised error over the episodes alive at each time, per run: tidy table."""
+    """Mean normalised error over the episodes alive at each time, per run (each run's
+    ``test/curve.csv``): tidy table."""
     rows = []
     for r in runs:
-        steps = pd.read_csv(
-            r.paths.evaluation("test") / "steps.csv", usecols=["step", "time", "norm_error"]
-        )
-        curve = steps.groupby("step", as_index=False).agg(
-            time=("time", "first"), norm_error=("norm_error", "mean")
+        curve = pd.read_csv(
+            r.paths.evaluation("test") / CURVE_TABLE, usecols=["step", "time", "norm_error"]
         )
         curve["method"], curve["system"], curve["seed"] = r.method, r.system, r.seed
         curve["preset"], curve["total_steps"] = r.preset, r.total_steps
@@ -282,11 +290,7 @@ def figure6(runs: list[RunRecord], out: Path) -> list[Path]:
         styles = _curve_styles(keys)
         for key in keys:
             r = chosen[key]
-            episodes = pd.read_csv(r.paths.evaluation("test") / "episodes.csv")
-            pick = episodes[(episodes["reference"] == 0) & (episodes["initial_error"] == 0)]
-            episode = int(pick["episode"].iloc[0])
-            steps = pd.read_csv(r.paths.evaluation("test") / "steps.csv")
-            steps = steps[steps["episode"] == episode]
+            steps = pd.read_csv(r.paths.evaluation("test") / TRAJECTORY_TABLE)
             if not drawn_reference:
                 ax.plot(steps[f"xref_{a}"], steps[f"xref_{b}"], "k--", lw=2, label="reference")
                 drawn_reference = True
@@ -343,9 +347,19 @@ def pooling_markdown(table: pd.DataFrame) -> str:
     return "\n".join(lines) + "\n"
 
 
-def build_report(root: str | Path | Sequence[str | Path], out: str | Path) -> dict[str, Any]:
+def build_report(
+    root: str | Path | Sequence[str | Path],
+    out: str | Path,
+    complete: bool = False,
+    progress: bool = False,
+) -> dict[str, Any]:
     """Write Table 1 (md, csv, tex), Figures 2 and 6 (png, pdf) and a README of the setup,
-    from the runs under ``root`` (a directory, or several: e.g. sweeps run side by side)."""
+    from the runs under ``root`` (a directory, or several: e.g. sweeps run side by side).
+
+    A run scored before its ``test/`` held the figures' tables counts in Table 1 and is left
+    out of the figures, or with ``complete`` gets them first from a checked re-evaluation
+    (:func:`cac.runs.complete_figure_tables`, seconds a run).
+    """
     import torch
 
     import cac
@@ -367,9 +381,11 @@ def build_report(root: str | Path | Sequence[str | Path], out: str | Path) -> di
     markdown = table_markdown(table)
     write_text(out / "table1.md", markdown)
     write_text(out / "table1.tex", table_latex(table))
-    # A run kept without its per-step table (a benchmark's runs in git keep only episodes.csv)
-    # still counts in Table 1; the figures need the steps.
-    drawn = [r for r in runs if (r.paths.evaluation("test") / "steps.csv").is_file()]
+    if complete:
+        lacking = [r for r in runs if not has_figure_tables(r.path)]
+        for r in tqdm(lacking, desc="complete figure tables", disable=not progress):
+            complete_figure_tables(r.path)
+    drawn = [r for r in runs if has_figure_tables(r.path)]
     curves = error_curves(drawn)
     atomic_write(out / "figure2_curves.csv", lambda p: curves.to_csv(p, index=False))
     figures = [*figure2(curves, out), *figure6(drawn, out)] if drawn else []
@@ -383,7 +399,9 @@ def build_report(root: str | Path | Sequence[str | Path], out: str | Path) -> di
         + (f" ({len(unfinished)} unfinished, left out)" if unfinished else "")
         + "."
         + (
-            f" {undrawn} of them lack `test/steps.csv` and are left out of the figures only."
+            f" {undrawn} of them lack `test/{CURVE_TABLE}` or `test/{TRAJECTORY_TABLE}` (scored "
+            "before they were written) and are left out of the figures only; `cac report "
+            "--complete` re-evaluates them to write these."
             if undrawn
             else ""
         ),

@@ -14,7 +14,8 @@ fixed-metric control (SPEC §13.1–§13.2).
 
 Every method gets the same number of configurations, each trained with the ``quick`` preset
 and the same seeds through one resumable sweep (``benchmarks/runs/tuning-STUDY/CONFIG/``):
-rerun the same command to continue or to add seeds. The table ranks configurations by
+rerun the same command to continue or to add seeds. ``--reuse benchmarks/runs/contraction``
+takes the presets' rows from the 10-seed table's runs of the same seeds and config. The table ranks configurations by
 **validation-bank** MAUC only (``summary.json``'s ``validation_mauc``: the best checkpoint's
 score on the validation bank); the test bank is not read, so choosing on this table does not
 tune on it. Writes ``benchmarks/results/contraction_tuning.{md,json}``.
@@ -325,6 +326,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default=None, help="default: benchmarks/runs/tuning-STUDY")
     parser.add_argument("--results", default="benchmarks/results")
     parser.add_argument(
+        "--reuse",
+        metavar="SWEEP",
+        help="copy in that sweep's finished runs of a job's seed and config instead of training "
+        "them: the presets' rows (ppo, fixed, cac) from benchmarks/runs/contraction",
+    )
+    parser.add_argument(
         "--report-only",
         action="store_true",
         help="tabulate the runs that have finished, train nothing (the sweep resumes later)",
@@ -352,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
         check_existing(jobs)  # never tabulate a run of another config than the one named
         results = [finished_record(job) for job in jobs]
     else:
-        results = run_sweep(jobs, root, workers=args.workers)
+        results = run_sweep(jobs, root, workers=args.workers, reuse=args.reuse)
     rows = []
     for name, (method, overrides) in configs.items():
         for system in systems:

@@ -20,7 +20,7 @@ from cac.experiments.report import (
     interquartile_mean,
     table1,
 )
-from cac.experiments.sweep import Job, SweepProgress, plan, run_sweep
+from cac.experiments.sweep import Job, SweepProgress, plan, reuse_finished, run_sweep
 from cac.runs import find_runs
 
 GAE = "ppo.gae_lambda"
@@ -317,6 +317,29 @@ def test_report_counts_a_run_without_its_figure_tables_in_table1_only(tmp_path):
     built = build_report(runs, tmp_path / "bare")
     assert len(built["left_out_of_figures"]) == 2
     assert not (tmp_path / "bare" / "figure2_tracking_error.png").exists()
+
+
+def test_a_sweep_reuses_only_finished_runs_of_its_own_config(tmp_path):
+    source = tmp_path / "source"
+    _fake_run(source, "ppo", "car", 0, 1.0, 0.05, name="runs/car/ppo/seed0")
+    _fake_run(source, "ppo", "car", 1, 2.0, 0.05, name="runs/car/ppo/seed1", **{GAE: 0.9})
+    _fake_run(source, "ppo", "car", 2, 3.0, 0.05, name="runs/car/ppo/seed2")
+    (source / "runs/car/ppo/seed2/summary.json").unlink()  # unfinished
+    (source / "runs/car/ppo/seed0/.lock").write_text("1\n")
+    jobs = plan(["car"], ["ppo"], range(4), "quick", tmp_path / "study", {"total_steps": 1000})
+    (Path(jobs[3].out) / "test").mkdir(parents=True)  # a run of its own already
+    copied = reuse_finished(jobs, source)
+    assert copied == [jobs[0].out]
+    reused = Path(jobs[0].out)
+    assert not (reused / ".lock").exists()
+    assert (reused / "summary.json").read_bytes() == (
+        source / "runs/car/ppo/seed0/summary.json"
+    ).read_bytes()
+    assert not Path(jobs[1].out).exists() and not Path(jobs[2].out).exists()
+    assert list(Path(jobs[3].out).iterdir()) == [Path(jobs[3].out) / "test"]
+    assert reuse_finished(jobs, source) == []  # copied once
+    with pytest.raises(FileNotFoundError, match="holds no sweep"):
+        reuse_finished(jobs, tmp_path / "nowhere")
 
 
 def test_report_skips_runs_a_sweep_set_aside(tmp_path):

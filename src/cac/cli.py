@@ -360,6 +360,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         progress=not args.json,
         force=args.force,
         together=args.seeds_together,
+        reuse=args.reuse,
     )
     failed = [r for r in results if r["status"] == "failed"]
     counts = {status: sum(r["status"] == status for r in results) for status in _STATUSES}
@@ -728,6 +729,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--force",
         action="store_true",
         help="move aside runs whose config differs from the job's (DIR.replaced-K) and retrain",
+    )
+    p.add_argument(
+        "--reuse",
+        metavar="SWEEP",
+        help="first copy in the finished runs of another sweep that have a job's (system, "
+        "method, seed) and config, instead of training them again",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_sweep)

@@ -131,6 +131,40 @@ def check_existing(jobs: Sequence[Job], force: bool = False) -> list[str]:
     return moved
 
 
+def reuse_finished(jobs: Sequence[Job], source: str | Path) -> list[str]:
+    """Copy into each job that has no run yet the finished run of the same (system, method,
+    seed) of the sweep ``source`` (``SOURCE/runs/SYSTEM/METHOD/seedS``), where its config is the
+    job's: a study's preset rows taken from a benchmark that trained them, by the command
+    itself. A run of another config, or unfinished, is not copied. Returns the copies made.
+    """
+    import shutil
+
+    from cac.algos.registry import algorithm_class
+    from cac.rundir import is_own_file, read_json
+
+    source = Path(source)
+    if not (source / "runs").is_dir():
+        raise FileNotFoundError(f"{source} holds no sweep (no {source / 'runs'})")
+    copied = []
+    for job in jobs:
+        target = Path(job.out)
+        origin = source / target.relative_to(target.parents[3])
+        run = RunPaths.of(origin)
+        if target.exists() or not run.summary.is_file():
+            continue
+        wanted = job.config()
+        if algorithm_class(wanted.algo).config_changes(read_json(run.config), wanted):
+            continue
+        partial = target.with_name(f".{target.name}.reuse.tmp")
+        shutil.rmtree(partial, ignore_errors=True)
+        shutil.copytree(
+            origin, partial, ignore=lambda _, names: [n for n in names if is_own_file(n)]
+        )
+        os.replace(partial, target)  # a run appears whole or not at all
+        copied.append(str(target))
+    return copied
+
+
 def _cell(job: Job) -> tuple[str, ...]:
     """What the seeds trained together share: everything of the job but its seed."""
     return job.system, job.method, job.preset, json.dumps(job.overrides, sort_keys=True)
@@ -499,6 +533,7 @@ def run_sweep(
     on_result: Callable[[dict[str, Any]], None] | None = None,
     force: bool = False,
     together: int | None = None,
+    reuse: str | Path | None = None,
 ) -> list[dict[str, Any]]:
     """Run ``jobs`` on ``backend``; writes ``OUT/sweep.json`` after every finished job. One
     sweep writes to ``OUT`` at a time (``OUT/.lock``); a second is refused, naming the first.
@@ -507,9 +542,10 @@ def run_sweep(
     one batch (default: where that pays, :data:`BATCHING_MINIBATCH`, :func:`auto_together`,
     as many as keep every worker busy, at most 10; elsewhere one).
 
-    Existing runs are checked against the jobs first (:func:`check_existing`; ``force``
-    moves stale ones aside). With ``progress``, a :class:`SweepProgress` bar and status lines
-    go to stderr.
+    With ``reuse``, jobs without a run first get the same run of that sweep
+    (:func:`reuse_finished`). Existing runs are checked against the jobs first
+    (:func:`check_existing`; ``force`` moves stale ones aside). With ``progress``, a
+    :class:`SweepProgress` bar and status lines go to stderr.
     """
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose from: {', '.join(BACKENDS)}")
@@ -519,6 +555,10 @@ def run_sweep(
     # One sweep per root at a time: a second would overwrite OUT/sweep.json with its own jobs.
     lock = RunLock(out).acquire()
     try:
+        if reuse is not None:
+            reused = reuse_finished(jobs, reuse)
+            if progress and reused:
+                print(f"reused {len(reused)} finished runs of {reuse}", file=sys.stderr)
         check_existing(jobs, force)
         groups = batches(jobs, together, workers)
         board = SweepProgress(jobs, f"sweep ({backend})", enabled=progress)

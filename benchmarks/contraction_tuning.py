@@ -14,8 +14,9 @@ fixed-metric control (SPEC §13.1–§13.2).
 
 Every method gets the same number of configurations, each trained with the ``quick`` preset
 and the same seeds through one resumable sweep (``benchmarks/runs/tuning-STUDY/CONFIG/``):
-rerun the same command to continue or to add seeds. ``--reuse benchmarks/runs/contraction``
-takes the presets' rows from the 10-seed table's runs of the same seeds and config. The table ranks configurations by
+rerun the same command to continue or to add seeds. ``--reuse
+benchmarks/runs/contraction`` takes the presets' rows from the 10-seed table's runs of the
+same seeds and config. The table ranks configurations by
 **validation-bank** MAUC only (``summary.json``'s ``validation_mauc``: the best checkpoint's
 score on the validation bank); the test bank is not read, so choosing on this table does not
 tune on it. Writes ``benchmarks/results/contraction_tuning.{md,json}``.
@@ -337,6 +338,8 @@ def main(argv: list[str] | None = None) -> int:
         help="tabulate the runs that have finished, train nothing (the sweep resumes later)",
     )
     args = parser.parse_args(argv)
+    if args.reuse and args.report_only:
+        parser.error("--reuse copies runs in before training; --report-only trains nothing")
     systems = [s for s in args.systems.split(",") if s]
     configs = dict(STUDIES[args.study])
     if args.configs:

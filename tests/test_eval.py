@@ -200,8 +200,16 @@ def test_report_completes_the_figure_tables_of_an_older_run(tmp_path):
     assert main(["report", str(run), "--out", str(tmp_path / "report"), "--complete"]) == 0
     assert {name: (run / "test" / name).read_bytes() for name in written} == written
     assert (tmp_path / "report" / "figure2_tracking_error.png").is_file()
-    episodes = pd.read_csv(run / "test" / "episodes.csv")
-    episodes.loc[3, "mauc"] *= 1.001
-    episodes.to_csv(run / "test" / "episodes.csv", index=False)
-    with pytest.raises(ValueError, match=r"differs from .* by up to 9\.99e-04"):
-        complete_figure_tables(run)
+    recorded = pd.read_csv(run / "test" / "episodes.csv")
+    for value, gap in ((recorded.loc[3, "mauc"] * 1.001, r"9\.99e-04"), (float("nan"), "nan")):
+        for name in written:
+            (run / "test" / name).unlink(missing_ok=True)
+        episodes = recorded.copy()
+        episodes.loc[3, "mauc"] = value
+        episodes.to_csv(run / "test" / "episodes.csv", index=False)
+        with pytest.raises(ValueError, match=f"differs from .* by up to {gap}"):
+            complete_figure_tables(run)
+        assert not has_figure_tables(run)
+    built = main(["report", str(run), "--out", str(tmp_path / "again"), "--complete", "--json"])
+    assert built == 0 and not has_figure_tables(run)  # refused, named, the report still built
+    assert "not completed: `" in (tmp_path / "again" / "README.md").read_text()

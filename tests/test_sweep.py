@@ -320,6 +320,8 @@ def test_report_counts_a_run_without_its_figure_tables_in_table1_only(tmp_path):
 
 
 def test_a_sweep_reuses_only_finished_runs_of_its_own_config(tmp_path):
+    """--reuse copies a finished run of the job's config, and nothing else, and never over a
+    run the sweep has; the sweep then reports the copy as finished."""
     source = tmp_path / "source"
     _fake_run(source, "ppo", "car", 0, 1.0, 0.05, name="runs/car/ppo/seed0")
     _fake_run(source, "ppo", "car", 1, 2.0, 0.05, name="runs/car/ppo/seed1", **{GAE: 0.9})
@@ -340,6 +342,14 @@ def test_a_sweep_reuses_only_finished_runs_of_its_own_config(tmp_path):
     assert reuse_finished(jobs, source) == []  # copied once
     with pytest.raises(FileNotFoundError, match="holds no sweep"):
         reuse_finished(jobs, tmp_path / "nowhere")
+    stray = Job("car", "ppo", 0, "quick", str(tmp_path / "seed0"), {"total_steps": 1000})
+    with pytest.raises(ValueError, match="not a sweep's job directory"):
+        reuse_finished([stray], source)
+    assert not find_runs(tmp_path / "study")[1]  # no temporary copy left to be found
+
+    fresh = plan(["car"], ["ppo"], range(1), "quick", tmp_path / "fresh", {"total_steps": 1000})
+    (result,) = run_sweep(fresh, tmp_path / "fresh", workers=1, progress=False, reuse=source)
+    assert result["status"] == "skipped" and result["summary"]["mauc_mean"] == 1.0
 
 
 def test_report_skips_runs_a_sweep_set_aside(tmp_path):

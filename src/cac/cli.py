@@ -329,14 +329,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _print_written(out: Path) -> None:
-    names = (
-        "episodes.csv",
-        "steps.csv",
-        "curve.csv",
-        "trajectory.csv",
-        "tracking.png",
-        "summary.json",
-    )
+    from cac.eval.harness import CURVE_TABLE, TRAJECTORY_TABLE
+
+    tables = ("episodes.csv", "steps.csv", CURVE_TABLE, TRAJECTORY_TABLE)
+    names = (*tables, "tracking.png", "summary.json")
     print("wrote " + ", ".join(str(out / name) for name in names))
 
 
@@ -456,6 +452,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         print(f"report of {result['runs']} runs in {args.out}: " + ", ".join(result["files"]))
         if result["unfinished"]:
             print(f"left out {len(result['unfinished'])} unfinished runs")
+        for path, why in result["not_completed"].items():
+            print(f"not completed (left out of the figures): {path}: {why}")
     return 0
 
 

@@ -14,6 +14,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import pandas as pd
+
 from cac.algos.config import TrainConfig, from_dict, replace, to_dict
 from cac.algos.methods import METHODS, method_of
 from cac.algos.presets import PRESETS, preset_config
@@ -24,7 +27,7 @@ from cac.eval.harness import CURVE_TABLE, TRAJECTORY_TABLE, evaluate, save_figur
 from cac.eval.perturb import Perturbation
 from cac.eval.scoring import score
 from cac.io import write_json
-from cac.rundir import RunLock, RunPaths, read_json
+from cac.rundir import RunLock, RunPaths, is_own_file, read_json
 from cac.systems import make_system
 
 
@@ -110,9 +113,6 @@ def complete_figure_tables(run_dir: str | Path) -> float:
     :data:`FIGURE_TABLE_RTOL`); nothing that training wrote is changed. Returns the largest
     relative difference seen.
     """
-    import numpy as np
-    import pandas as pd
-
     run = RunPaths.of(run_dir)
     recorded_path = run.evaluation("test") / "episodes.csv"
     if not recorded_path.is_file():
@@ -130,11 +130,11 @@ def complete_figure_tables(run_dir: str | Path) -> float:
                 "the run was scored on another bank"
             )
         gap = float(np.max(np.abs(again - recorded) / np.maximum(np.abs(recorded), 1e-12)))
-        if gap > FIGURE_TABLE_RTOL:
+        if not gap <= FIGURE_TABLE_RTOL:  # a NaN fails too
             raise ValueError(
                 f"{run_dir}: the re-evaluated test MAUC differs from {recorded_path} by up to "
-                f"{gap:.2e} (relative): not the controller that was scored; figure tables not "
-                "written"
+                f"{gap:.2e} (relative): not the controller that was scored, or scored on another "
+                "kind of CPU (summary.json's cpu); figure tables not written"
             )
         save_figure_tables(run.evaluation("test"), result)
     finally:
@@ -271,7 +271,9 @@ def find_runs(root: str | Path) -> tuple[list[RunRecord], list[Path]]:
     for config_path in sorted(root.rglob("config.json")):
         path = config_path.parent
         inside = path.relative_to(root).parts
-        if path.name == "dynamics" or any(SET_ASIDE.search(part) for part in inside):
+        if path.name == "dynamics" or any(
+            SET_ASIDE.search(part) or is_own_file(part) for part in inside
+        ):
             continue
         run = RunPaths.of(path)
         if not run.summary.is_file():

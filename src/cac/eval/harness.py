@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import pandas as pd
@@ -152,7 +153,7 @@ def evaluate(
 
 STEP_TABLE_REFERENCES = 10
 """``steps.csv`` holds the episodes of the first 10 references of a bank: every step of the
-1000-episode test bank would be tens of MB a run, and the figures need only these."""
+1000-episode test bank would be tens of MB a run."""
 
 CURVE_TABLE = "curve.csv"
 """Mean normalised error at each step over every episode of the bank (Figure 2), a few kB."""
@@ -177,31 +178,41 @@ def example_episode(result: Evaluation) -> pd.DataFrame:
     ep = result.episodes
     first = ep[(ep["reference"] == 0) & (ep["initial_error"] == 0)]["episode"]
     if first.empty:
-        raise ValueError("the bank has no episode at reference 0 and initial error 0")
+        raise ValueError(
+            "the evaluation has no episode at reference 0 and initial error 0, the one "
+            f"{TRAJECTORY_TABLE} holds: a bank must start with that episode"
+        )
     return result.steps[result.steps["episode"] == int(first.iloc[0])].reset_index(drop=True)
 
 
 def save_figure_tables(out: str | Path, result: Evaluation) -> Path:
     """Write :data:`CURVE_TABLE` and :data:`TRAJECTORY_TABLE` of ``result`` to ``out``."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    curve, trajectory = error_curve(result.steps), example_episode(result)
-    atomic_write(out / CURVE_TABLE, lambda p: curve.to_csv(p, index=False))
-    atomic_write(out / TRAJECTORY_TABLE, lambda p: trajectory.to_csv(p, index=False))
-    return out
+    return _save_tables(out, _figure_tables(result))
 
 
 def save_evaluation(out: str | Path, result: Evaluation) -> Path:
     """Write ``episodes.csv`` (every episode), ``steps.csv`` (every step of the episodes of
     the first :data:`STEP_TABLE_REFERENCES` references) and the figures' tables
-    (:func:`save_figure_tables`) of ``result`` to ``out`` atomically."""
+    (:func:`save_figure_tables`) of ``result`` to ``out``, each atomically."""
+    shown = result.episodes["episode"][result.episodes["reference"] < STEP_TABLE_REFERENCES]
+    tables = {
+        "episodes.csv": result.episodes,
+        "steps.csv": result.steps[result.steps["episode"].isin(shown)],
+        **_figure_tables(result),  # before anything is written: it may refuse the bank
+    }
+    return _save_tables(out, tables)
+
+
+def _figure_tables(result: Evaluation) -> dict[str, pd.DataFrame]:
+    return {CURVE_TABLE: error_curve(result.steps), TRAJECTORY_TABLE: example_episode(result)}
+
+
+def _save_tables(out: str | Path, tables: dict[str, pd.DataFrame]) -> Path:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    shown = result.episodes["episode"][result.episodes["reference"] < STEP_TABLE_REFERENCES]
-    steps = result.steps[result.steps["episode"].isin(shown)]
-    atomic_write(out / "episodes.csv", lambda p: result.episodes.to_csv(p, index=False))
-    atomic_write(out / "steps.csv", lambda p: steps.to_csv(p, index=False))
-    return save_figure_tables(out, result)
+    for name, table in tables.items():
+        atomic_write(out / name, partial(table.to_csv, index=False))
+    return out
 
 
 def _step_table(system: ControlAffineSystem, r: Rollout, norm_err: Tensor) -> pd.DataFrame:

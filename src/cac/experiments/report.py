@@ -358,7 +358,8 @@ def build_report(
 
     A run scored before its ``test/`` held the figures' tables counts in Table 1 and is left
     out of the figures, or with ``complete`` gets them first from a checked re-evaluation
-    (:func:`cac.runs.complete_figure_tables`, seconds a run).
+    (:func:`cac.runs.complete_figure_tables`, seconds a run); a run that fails the check stays
+    out of the figures, listed with the reason in the README and under ``not_completed``.
     """
     import torch
 
@@ -375,16 +376,22 @@ def build_report(
     where = ", ".join(f"`{d}`" for d in roots)
     if not runs:
         raise ValueError(f"no finished runs (summary.json) under {where.replace('`', '')}")
+    # Completion first, so that a failure leaves the report as it was.
+    completed: dict[str, float] = {}
+    refused: dict[str, str] = {}
+    if complete:
+        lacking = [r for r in runs if not has_figure_tables(r.path)]
+        for r in tqdm(lacking, desc="complete figure tables", disable=not progress):
+            try:
+                completed[str(r.path)] = complete_figure_tables(r.path)
+            except (OSError, RuntimeError, ValueError) as e:
+                refused[str(r.path)] = str(e)
     out.mkdir(parents=True, exist_ok=True)
     table = table1(runs)
     atomic_write(out / "table1.csv", lambda p: table.to_csv(p, index=False))
     markdown = table_markdown(table)
     write_text(out / "table1.md", markdown)
     write_text(out / "table1.tex", table_latex(table))
-    if complete:
-        lacking = [r for r in runs if not has_figure_tables(r.path)]
-        for r in tqdm(lacking, desc="complete figure tables", disable=not progress):
-            complete_figure_tables(r.path)
     drawn = [r for r in runs if has_figure_tables(r.path)]
     curves = error_curves(drawn)
     atomic_write(out / "figure2_curves.csv", lambda p: curves.to_csv(p, index=False))
@@ -404,8 +411,16 @@ def build_report(
             "--complete` re-evaluates them to write these."
             if undrawn
             else ""
+        )
+        + (
+            f" {len(completed)} runs got them from `--complete` (re-evaluated test MAUC within "
+            f"{max(completed.values()):.1e} of the recorded, relative)."
+            if completed
+            else ""
         ),
         "",
+        *(f"- not completed: `{path}`: {why}" for path, why in sorted(refused.items())),
+        *([""] if refused else []),
         f"MAUC on each system's fixed test bank ({shape.references} references × "
         f"{shape.errors} initial errors, bank seeds "
         + ", ".join(f"{s}: {bank_seed(s, 'test')}" for s in systems)
@@ -437,6 +452,8 @@ def build_report(
         "runs": len(runs),
         "unfinished": [str(u) for u in unfinished],
         "left_out_of_figures": sorted({str(r.path) for r in runs} - {str(r.path) for r in drawn}),
+        "completed": completed,
+        "not_completed": refused,
         "files": sorted(
             str(p)
             for p in [

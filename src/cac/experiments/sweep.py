@@ -32,7 +32,7 @@ from tqdm.auto import tqdm
 from cac.algos.config import TrainConfig
 from cac.algos.methods import METHODS
 from cac.io import write_json
-from cac.rundir import RunLock, RunPaths
+from cac.rundir import RunLock, RunPaths, is_own_file, read_json
 from cac.runs import set_aside_path
 
 BACKENDS = ("local", "ray")
@@ -58,6 +58,14 @@ class Job:
         return preset_config(algo, self.system, self.preset, self.seed, **overrides)
 
 
+def job_dir(out: str | Path, system: str, method: str, seed: int) -> Path:
+    """Where the sweep ``out`` keeps a job's run: ``OUT/runs/SYSTEM/METHOD/seedS``."""
+    from cac.systems import system_name
+
+    # A module:Class system's directory is its registry name, free of the colon.
+    return Path(out) / "runs" / system_name(system) / method / f"seed{seed}"
+
+
 def plan(
     systems: Sequence[str],
     methods: Sequence[str],
@@ -68,7 +76,7 @@ def plan(
 ) -> list[Job]:
     """Every (system, method, seed) job, with clear errors for unknown names."""
     from cac.algos.presets import PRESETS
-    from cac.systems import check_system, system_name
+    from cac.systems import check_system
 
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
@@ -77,17 +85,8 @@ def plan(
         check_system(system)
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose from: {', '.join(PRESETS)}")
-    root = Path(out) / "runs"
     jobs = [
-        Job(
-            system,
-            method,
-            seed,
-            preset,
-            # A module:Class system's directory is its registry name, free of the colon.
-            str(root / system_name(system) / method / f"seed{seed}"),
-            overrides or {},
-        )
+        Job(system, method, seed, preset, str(job_dir(out, system, method, seed)), overrides or {})
         for system in systems
         for method in methods
         for seed in seeds
@@ -97,6 +96,16 @@ def plan(
     return jobs
 
 
+def config_changes(job: Job, run: RunPaths) -> list[str]:
+    """How the config of the run in ``run`` differs from the one ``job`` trains, in the fields
+    its method reads (:meth:`cac.algos.base.Algorithm.config_changes`); empty if it is the
+    job's run."""
+    from cac.algos.registry import algorithm_class
+
+    wanted = job.config()
+    return algorithm_class(wanted.algo).config_changes(read_json(run.config), wanted)
+
+
 def check_existing(jobs: Sequence[Job], force: bool = False) -> list[str]:
     """Make sure no job reports a result of another config than the one it asks for.
 
@@ -104,16 +113,12 @@ def check_existing(jobs: Sequence[Job], force: bool = False) -> list[str]:
     naming the differing fields; with ``force`` that directory is moved aside, to
     ``DIR.replaced-K``, and the job trains afresh. Returns the directories moved aside.
     """
-    from cac.algos.registry import algorithm_class
-    from cac.rundir import RunPaths, read_json
-
     stale = []
     for job in jobs:
         run = RunPaths.of(job.out)
         if not run.config.is_file():
             continue
-        wanted = job.config()
-        changes = algorithm_class(wanted.algo).config_changes(read_json(run.config), wanted)
+        changes = config_changes(job, run)
         if changes:
             stale.append((job, changes))
     if stale and not force:
@@ -133,34 +138,36 @@ def check_existing(jobs: Sequence[Job], force: bool = False) -> list[str]:
 
 def reuse_finished(jobs: Sequence[Job], source: str | Path) -> list[str]:
     """Copy into each job that has no run yet the finished run of the same (system, method,
-    seed) of the sweep ``source`` (``SOURCE/runs/SYSTEM/METHOD/seedS``), where its config is the
-    job's: a study's preset rows taken from a benchmark that trained them, by the command
-    itself. A run of another config, or unfinished, is not copied. Returns the copies made.
+    seed) of the sweep ``source`` (:func:`job_dir`) where that run's config is the job's (in
+    the fields the method reads, :func:`config_changes`): a study's preset rows taken from a
+    benchmark that trained them, by the command itself. A run of another config, or
+    unfinished, is not copied. Returns the copies made.
     """
     import shutil
-
-    from cac.algos.registry import algorithm_class
-    from cac.rundir import is_own_file, read_json
 
     source = Path(source)
     if not (source / "runs").is_dir():
         raise FileNotFoundError(f"{source} holds no sweep (no {source / 'runs'})")
     copied = []
     for job in jobs:
-        target = Path(job.out)
-        origin = source / target.relative_to(target.parents[3])
-        run = RunPaths.of(origin)
-        if target.exists() or not run.summary.is_file():
-            continue
-        wanted = job.config()
-        if algorithm_class(wanted.algo).config_changes(read_json(run.config), wanted):
+        target, place = Path(job.out), (job.system, job.method, job.seed)
+        if len(target.parents) < 4 or job_dir(target.parents[3], *place) != target:
+            raise ValueError(
+                f"{target} is not a sweep's job directory OUT/runs/SYSTEM/METHOD/seedS"
+            )
+        run = RunPaths.of(job_dir(source, *place))
+        if target.exists() or not run.summary.is_file() or config_changes(job, run):
             continue
         partial = target.with_name(f".{target.name}.reuse.tmp")
         shutil.rmtree(partial, ignore_errors=True)
-        shutil.copytree(
-            origin, partial, ignore=lambda _, names: [n for n in names if is_own_file(n)]
-        )
-        os.replace(partial, target)  # a run appears whole or not at all
+        try:
+            shutil.copytree(
+                run.root, partial, ignore=lambda _, names: [n for n in names if is_own_file(n)]
+            )
+            os.replace(partial, target)  # a run appears whole or not at all
+        except BaseException:
+            shutil.rmtree(partial, ignore_errors=True)
+            raise
         copied.append(str(target))
     return copied
 
@@ -542,9 +549,9 @@ def run_sweep(
     one batch (default: where that pays, :data:`BATCHING_MINIBATCH`, :func:`auto_together`,
     as many as keep every worker busy, at most 10; elsewhere one).
 
-    With ``reuse``, jobs without a run first get the same run of that sweep
-    (:func:`reuse_finished`). Existing runs are checked against the jobs first
-    (:func:`check_existing`; ``force`` moves stale ones aside). With ``progress``, a
+    Existing runs are checked against the jobs first (:func:`check_existing`; ``force``
+    moves stale ones aside); then, with ``reuse``, jobs without a run get the same run of that
+    sweep (:func:`reuse_finished`). With ``progress``, a
     :class:`SweepProgress` bar and status lines go to stderr.
     """
     if backend not in BACKENDS:
@@ -555,11 +562,11 @@ def run_sweep(
     # One sweep per root at a time: a second would overwrite OUT/sweep.json with its own jobs.
     lock = RunLock(out).acquire()
     try:
+        check_existing(jobs, force)
         if reuse is not None:
             reused = reuse_finished(jobs, reuse)
             if progress and reused:
                 print(f"reused {len(reused)} finished runs of {reuse}", file=sys.stderr)
-        check_existing(jobs, force)
         groups = batches(jobs, together, workers)
         board = SweepProgress(jobs, f"sweep ({backend})", enabled=progress)
         if backend == "local":

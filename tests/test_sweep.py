@@ -331,7 +331,7 @@ def test_a_sweep_reuses_only_finished_runs_of_its_own_config(tmp_path):
     jobs = plan(["car"], ["ppo"], range(4), "quick", tmp_path / "study", {"total_steps": 1000})
     (Path(jobs[3].out) / "test").mkdir(parents=True)  # a run of its own already
     copied = reuse_finished(jobs, source)
-    assert copied == [jobs[0].out]
+    assert copied == {jobs[0].out: str(source / "runs/car/ppo/seed0")}
     reused = Path(jobs[0].out)
     assert not (reused / ".lock").exists()
     assert (reused / "summary.json").read_bytes() == (
@@ -339,7 +339,7 @@ def test_a_sweep_reuses_only_finished_runs_of_its_own_config(tmp_path):
     ).read_bytes()
     assert not Path(jobs[1].out).exists() and not Path(jobs[2].out).exists()
     assert list(Path(jobs[3].out).iterdir()) == [Path(jobs[3].out) / "test"]
-    assert reuse_finished(jobs, source) == []  # copied once
+    assert reuse_finished(jobs, source) == {}  # copied once
     with pytest.raises(FileNotFoundError, match="holds no sweep"):
         reuse_finished(jobs, tmp_path / "nowhere")
     stray = Job("car", "ppo", 0, "quick", str(tmp_path / "seed0"), {"total_steps": 1000})
@@ -350,6 +350,12 @@ def test_a_sweep_reuses_only_finished_runs_of_its_own_config(tmp_path):
     fresh = plan(["car"], ["ppo"], range(1), "quick", tmp_path / "fresh", {"total_steps": 1000})
     (result,) = run_sweep(fresh, tmp_path / "fresh", workers=1, progress=False, reuse=source)
     assert result["status"] == "skipped" and result["summary"]["mauc_mean"] == 1.0
+    origin = str(source / "runs/car/ppo/seed0")
+    assert result["reused_from"] == origin
+    (again,) = run_sweep(fresh, tmp_path / "fresh", workers=1, progress=False)
+    assert again["reused_from"] == origin  # still attributed on a rerun without --reuse
+    recorded = json.loads((tmp_path / "fresh" / "sweep.json").read_text())["results"]
+    assert [r["reused_from"] for r in recorded] == [origin]
 
 
 def test_report_skips_runs_a_sweep_set_aside(tmp_path):

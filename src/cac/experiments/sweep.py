@@ -136,19 +136,20 @@ def check_existing(jobs: Sequence[Job], force: bool = False) -> list[str]:
     return moved
 
 
-def reuse_finished(jobs: Sequence[Job], source: str | Path) -> list[str]:
+def reuse_finished(jobs: Sequence[Job], source: str | Path) -> dict[str, str]:
     """Copy into each job that has no run yet the finished run of the same (system, method,
     seed) of the sweep ``source`` (:func:`job_dir`) where that run's config is the job's (in
     the fields the method reads, :func:`config_changes`): a study's preset rows taken from a
     benchmark that trained them, by the command itself. A run of another config, or
-    unfinished, is not copied. Returns the copies made.
+    unfinished, is not copied. Returns the copies made, each job's directory mapped to the
+    run it was copied from.
     """
     import shutil
 
     source = Path(source)
     if not (source / "runs").is_dir():
         raise FileNotFoundError(f"{source} holds no sweep (no {source / 'runs'})")
-    copied = []
+    copied = {}
     for job in jobs:
         target, place = Path(job.out), (job.system, job.method, job.seed)
         if len(target.parents) < 4 or job_dir(target.parents[3], *place) != target:
@@ -168,8 +169,20 @@ def reuse_finished(jobs: Sequence[Job], source: str | Path) -> list[str]:
         except BaseException:
             shutil.rmtree(partial, ignore_errors=True)
             raise
-        copied.append(str(target))
+        copied[str(target)] = str(run.root)
     return copied
+
+
+def _reused_before(out: Path) -> dict[str, str]:
+    """The ``reused_from`` of the runs an earlier sweep into ``out`` copied in (its
+    ``sweep.json``): a copy made once stays attributed on every rerun."""
+    try:
+        results = json.loads((out / "sweep.json").read_text())["results"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+    return {
+        r["out"]: r["reused_from"] for r in results if isinstance(r, dict) and "reused_from" in r
+    }
 
 
 def _cell(job: Job) -> tuple[str, ...]:
@@ -551,7 +564,8 @@ def run_sweep(
 
     Existing runs are checked against the jobs first (:func:`check_existing`; ``force``
     moves stale ones aside); then, with ``reuse``, jobs without a run get the same run of that
-    sweep (:func:`reuse_finished`). With ``progress``, a
+    sweep (:func:`reuse_finished`); their records in ``sweep.json`` name the run each was
+    copied from (``reused_from``), on this and every later rerun. With ``progress``, a
     :class:`SweepProgress` bar and status lines go to stderr.
     """
     if backend not in BACKENDS:
@@ -563,10 +577,12 @@ def run_sweep(
     lock = RunLock(out).acquire()
     try:
         check_existing(jobs, force)
+        reused = _reused_before(out)
         if reuse is not None:
-            reused = reuse_finished(jobs, reuse)
-            if progress and reused:
-                print(f"reused {len(reused)} finished runs of {reuse}", file=sys.stderr)
+            copied = reuse_finished(jobs, reuse)
+            reused.update(copied)
+            if progress and copied:
+                print(f"reused {len(copied)} finished runs of {reuse}", file=sys.stderr)
         groups = batches(jobs, together, workers)
         board = SweepProgress(jobs, f"sweep ({backend})", enabled=progress)
         if backend == "local":
@@ -576,6 +592,8 @@ def run_sweep(
         results: list[dict[str, Any]] = []
         start = time.perf_counter()
         for result in stream:
+            if result["status"] == "skipped" and result["out"] in reused:
+                result["reused_from"] = reused[result["out"]]
             results.append(result)
             board.finish(result)
             if on_result is not None:

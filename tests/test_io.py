@@ -2,10 +2,12 @@ import os
 import stat
 import tempfile
 
+import numpy as np
+import pandas as pd
 import pytest
 
 import cac.io
-from cac.io import atomic_write, current_umask, write_json, write_text
+from cac.io import CsvLog, atomic_write, current_umask, write_json, write_text
 
 
 @pytest.fixture
@@ -49,3 +51,38 @@ def test_umask_without_proc_falls_back_and_keeps_the_mask(tmp_path, umask, monke
     assert current_umask() == 0o027
     assert _mode(write_text(tmp_path / "a.txt", "a")) == 0o640
     assert umask(0o022) == 0o027  # the fallback put the mask back
+
+
+def test_csv_log_appends_and_writes_what_one_write_of_all_rows_would(tmp_path):
+    """Rows appended one by one, a column that appears late, and a fresh log over a longer
+    file (a resumed run's) all end in pandas' bytes for the same rows."""
+    rows = [
+        {"iteration": 1, "loss": 0.1 + 0.2, "kl": 1e-05},
+        {"iteration": 2, "loss": -3.0, "kl": float("nan")},
+        {"iteration": 3, "loss": 2.5, "kl": 0.5, "validation": 1.25},
+        {"iteration": 4, "loss": 1e20, "kl": np.float32(0.25)},
+    ]
+    path = tmp_path / "metrics.csv"
+    log = CsvLog(path)
+    for i in range(1, len(rows) + 1):
+        log.write(rows[:i])
+        expected = pd.DataFrame(rows[:i]).to_csv(index=False)
+        assert path.read_text() == expected
+    resumed = CsvLog(path)  # a new process resuming from the checkpoint of update 2
+    resumed.write([*rows[:2], {"iteration": 3, "loss": 7.0, "kl": 0.0}])
+    assert pd.read_csv(path)["loss"].tolist() == [0.30000000000000004, -3.0, 7.0]
+
+
+def test_csv_log_appends_instead_of_rewriting(tmp_path, monkeypatch):
+    """Once the header holds every column, a row costs one appended line, not a rewrite."""
+    path = tmp_path / "metrics.csv"
+    log = CsvLog(path)
+    rows = [{"iteration": 1, "loss": 0.5}]
+    log.write(rows)
+    rewrites = []
+    monkeypatch.setattr(cac.io, "write_text", lambda *a: rewrites.append(a))
+    for i in range(2, 50):
+        rows.append({"iteration": i, "loss": 1.0 / i})
+        log.write(rows)
+    assert not rewrites
+    assert pd.read_csv(path)["iteration"].tolist() == list(range(1, 50))

@@ -1,13 +1,18 @@
-"""Atomic file writes: a killed process never leaves a half-written result or checkpoint."""
+"""Atomic file writes (a killed process never leaves a half-written result or checkpoint) and
+append-only CSV logs."""
 
 from __future__ import annotations
 
+import csv
 import errno
+import io
 import json
+import math
+import numbers
 import os
 import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -88,3 +93,56 @@ def write_text(path: str | os.PathLike[str], text: str) -> Path:
 def write_json(path: str | os.PathLike[str], data: Any) -> Path:
     """Atomically write ``data`` as indented JSON (NaN and infinities are refused)."""
     return write_text(path, json.dumps(data, indent=2, allow_nan=False) + "\n")
+
+
+def _csv_cell(value: Any) -> str:
+    """One CSV cell: a missing or NaN value empty, an integer as such, a real number as its
+    shortest round-trip repr, anything else as text."""
+    if value is None or isinstance(value, bool):
+        return "" if value is None else str(value)
+    if isinstance(value, numbers.Integral):
+        return str(int(value))
+    if isinstance(value, numbers.Real):
+        number = float(value)
+        return "" if math.isnan(number) else repr(number)
+    return str(value)
+
+
+class CsvLog:
+    """A CSV file of rows (dicts) that grows by one appended line per row.
+
+    Rewriting a whole log per row costs time quadratic in its length: at the ``paper``
+    preset's ~15 000 updates a run, 10 seeds' ``metrics.csv`` rewritten every update took
+    longer than training itself. So a row is appended, and the file is rewritten (atomically)
+    only when a row brings a column the header lacks (a validation's figures, say) and at the
+    first write of the process, which drops any rows a killed run wrote after the checkpoint
+    it resumes from. Either way the bytes are those of writing every row at once, the header
+    the columns in order of first appearance.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        self._columns: dict[str, None] | None = None
+
+    def write(self, rows: Sequence[Mapping[str, Any]]) -> None:
+        """Bring the file to ``rows``, of which only the last is new since the previous call."""
+        if not rows:
+            return
+        last = rows[-1]
+        if self._columns is not None and all(key in self._columns for key in last):
+            line = io.StringIO()
+            self._writer(line).writerow(_csv_cell(last.get(k)) for k in self._columns)
+            with open(self.path, "a", encoding="utf-8") as f:
+                f.write(line.getvalue())
+            return
+        columns = dict.fromkeys(key for row in rows for key in row)
+        text = io.StringIO()
+        writer = self._writer(text)
+        writer.writerow(columns)
+        writer.writerows([_csv_cell(row.get(k)) for k in columns] for row in rows)
+        write_text(self.path, text.getvalue())
+        self._columns = columns
+
+    @staticmethod
+    def _writer(stream: io.StringIO) -> Any:
+        return csv.writer(stream, lineterminator="\n")

@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pandas as pd
 import torch
 from tqdm.auto import tqdm
 
@@ -34,7 +33,7 @@ from cac.checkpoints import load_payload, save_payload
 from cac.eval.banks import make_bank
 from cac.eval.harness import evaluate
 from cac.eval.scoring import score
-from cac.io import atomic_write, write_json
+from cac.io import CsvLog, write_json
 from cac.models.dynamics import LearnedSystem
 from cac.models.policy import PolicyController
 from cac.rl.ppo import collect, split
@@ -206,6 +205,7 @@ class Trainer:
             self._lock.release()
             raise
         self._tensorboard = self._open_tensorboard()
+        self._metrics = CsvLog(self.run.metrics)
         self.seeds_together = 1
         """How many seeds this one trained with (its wall-clock figures are the group's)."""
 
@@ -306,8 +306,7 @@ class Trainer:
             )
 
     def _write_metrics(self) -> None:
-        frame = pd.DataFrame(self.state.rows)
-        atomic_write(self.run.metrics, lambda p: frame.to_csv(p, index=False))
+        self._metrics.write(self.state.rows)
         if self._tensorboard is not None:
             row = self.state.rows[-1]
             for name, value in row.items():

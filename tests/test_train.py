@@ -391,3 +391,22 @@ def test_actor_certificate_penalty_is_logged_and_changes_training(tmp_path):
         assert summary["mauc_mean"] != plain["mauc_mean"]
         runs[metric] = logged
     assert not runs["cmg"].equals(runs["identity"])
+
+
+def test_wall_time_counts_validations_and_checkpoints(tmp_path, monkeypatch):
+    """A run's wall time is end to end: the time spent validating and checkpointing between
+    updates is part of it (each validation here is slowed by 0.5 s)."""
+    import time
+
+    validate = Trainer._validate
+
+    def slow(self):
+        time.sleep(0.5)
+        return validate(self)
+
+    monkeypatch.setattr(Trainer, "_validate", slow)
+    summary = _train(tmp_path, "run", algo="ppo").train()
+    validations = pd.read_csv(tmp_path / "run" / "metrics.csv")["validation_mauc"].notna()
+    # The last validation ends the run; the ones before it are in its wall time.
+    assert summary["wall_seconds"] >= 0.5 * (validations.sum() - 1)
+    assert validations.sum() >= 3

@@ -444,10 +444,14 @@ class SeedGroup:
         ]
         stats = self.cls.update_all(algorithms, [r for r, _ in absorbed])
         # Wall-clock figures of a seed are those of its group: what one waited for it.
-        seconds = time.perf_counter() - start
+        updated = time.perf_counter()
         for t, (_, row), figures in zip(trainers, absorbed, stats, strict=True):
             row.update(figures)
-            t.conclude(row, seconds)
+            t.conclude(row, updated - start)
+        # The validations, metrics rows and checkpoints too (the next row counts them).
+        concluded = time.perf_counter() - updated
+        for t in trainers:
+            t.state.wall_seconds += concluded
 
 
 class SeedsDiverged(RuntimeError):

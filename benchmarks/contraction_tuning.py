@@ -230,7 +230,9 @@ visited test states under the true model, short of issue 12's 90%. Some gain K w
 84% of them with the same metric, so 21 points are the policy's and 16 the metric's. The
 penalty at weight 1 instead of 0.1 presses on the policy's part, 32 CMG steps a phase instead
 of 16 on the metric's. Today's CAC, CAC without the penalty and the fixed metric are the
-10-seed table's seeds and ``benchmarks/runs/pvtol-no-penalty``'s, copied in."""
+10-seed table's seeds and ``benchmarks/runs/pvtol-no-penalty``'s, copied in. Run with
+``--systems quadrotor`` too (its CAC certifies 81%, some gain 99%: the policy's part),
+without ``cac-cmg-steps32``."""
 
 STUDIES = {
     "penalty": PENALTY,

@@ -96,7 +96,15 @@ def test_fit_dynamics_json(tmp_path, capsys):
     assert main(argv) == 0
     m = _json(capsys)
     assert m["heldout_mse"] >= 0 and m["heldout_rel_error"] >= 0 and m["uniform_mse"] >= 0
-    assert {p.name for p in out.iterdir()} == {"config.json", "model.pt", "metrics.json"}
+    files = {"config.json", "model.pt", "metrics.json"}
+    assert {p.name for p in out.iterdir()} - {".lock"} == files
+    # A second fit into the same directory, or one into a run directory, asks first.
+    model = (out / "model.pt").read_bytes()
+    assert main(argv) == 2
+    assert "is not empty (config.json, metrics.json, model.pt)" in capsys.readouterr().err
+    assert (out / "model.pt").read_bytes() == model
+    assert main([*argv, "--seed", "1", "--force"]) == 0
+    assert (out / "model.pt").read_bytes() != model
 
 
 def test_certify_report_with_and_without_policy(tmp_path, capsys):

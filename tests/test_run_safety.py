@@ -37,10 +37,23 @@ def test_a_run_that_failed_before_it_started_can_be_retried(tmp_path, capsys):
     capsys.readouterr()
     assert not out.exists() or not any(out.iterdir())
     # ... and a run killed before its first checkpoint (config only) is started afresh.
+    from cac.algos.config import to_dict
+    from cac.algos.presets import preset_config
+
     out.mkdir(exist_ok=True)
-    (out / "config.json").write_text("{}")
+    (out / "config.json").write_text(json.dumps(to_dict(preset_config("ppo", "car", "smoke"))))
     assert _train(out) == 0
     assert json.loads(capsys.readouterr().out)["mauc_mean"] > 0
+
+
+@pytest.mark.parametrize("text", ['{"optimizer": "adam"}', "lr: 0.1\n", "[]"])
+def test_a_config_json_of_another_tool_is_not_overwritten(tmp_path, capsys, text):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "config.json").write_text(text)
+    assert _train(out) == 2
+    assert "is not empty and holds no run (config.json)" in capsys.readouterr().err
+    assert (out / "config.json").read_text() == text
 
 
 def test_one_writer_per_run_directory(tmp_path):

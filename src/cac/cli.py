@@ -122,6 +122,7 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
 
 def cmd_fit_dynamics(args: argparse.Namespace) -> int:
     from cac.algos.fit_dynamics import DynamicsConfig, fit_and_report, save_dynamics
+    from cac.rundir import RunLock, is_own_file
 
     config = DynamicsConfig(
         system=args.system,
@@ -130,8 +131,20 @@ def cmd_fit_dynamics(args: argparse.Namespace) -> int:
         train_transitions=args.transitions,
         heldout_transitions=max(1, args.transitions // 10),
     )
-    result = fit_and_report(config, progress=not args.json)
-    save_dynamics(args.out, config, result)
+    out = Path(args.out)
+    held = sorted(p.name for p in out.iterdir() if not is_own_file(p.name)) if out.is_dir() else []
+    if held and not args.force:
+        shown = ", ".join(held[:5]) + (", …" if len(held) > 5 else "")
+        raise ValueError(
+            f"{out} is not empty ({shown}); choose another --out, or pass --force to "
+            "replace a model there"
+        )
+    lock = RunLock(out).acquire()
+    try:
+        result = fit_and_report(config, progress=not args.json)
+        save_dynamics(out, config, result)
+    finally:
+        lock.release()
     m = dict(result.metrics, out=str(args.out))
     if args.json:
         _print_json(m)
@@ -627,6 +640,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive_int,
         default=200_000,
         help="training transitions (a tenth as many more are held out)",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="write into an --out directory that holds files (a model there is replaced)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_fit_dynamics)

@@ -66,15 +66,16 @@ def prepare_run_dir(
     """Lock the run directory (one writer) and write its config; returns the held lock.
 
     - A directory that holds files but no run is refused (its files are named) unless
-      ``force``: nothing of the user's is overwritten without asking.
-    - A run that never started (a config, but no checkpoint and no summary: it failed before
+      ``force``: nothing of the user's is overwritten without asking. A ``config.json`` that
+      is not a run's config (another tool's) is such a file.
+    - A run that never started (its config, but no checkpoint and no summary: it failed before
       its first checkpoint) is started afresh.
     - Any other run is continued only with ``resume`` and the same config; a different config
       is an error that names the differing fields.
 
     Temporary files a killed writer left behind are removed once the lock is held.
     """
-    if run.root.is_dir() and not run.config.is_file() and not force:
+    if run.root.is_dir() and not _holds_run_config(run) and not force:
         foreign = sorted(p.name for p in run.root.iterdir() if not is_own_file(p.name))
         if foreign:
             shown = ", ".join(foreign[:5]) + (", …" if len(foreign) > 5 else "")
@@ -104,6 +105,25 @@ def prepare_run_dir(
         lock.release()
         raise
     return lock
+
+
+RUN_CONFIG_KEYS = frozenset({"system", "algo", "preset", "seed", "total_steps"})
+"""Top-level keys every saved :class:`TrainConfig` has, whatever version wrote it."""
+
+
+def _holds_run_config(run: RunPaths) -> bool:
+    """Whether ``config.json`` is a run's: a config with a :class:`TrainConfig`'s keys, or any
+    config beside a checkpoint or summary (a damaged run config, which resuming names). Another
+    tool's ``config.json``, or text that is not JSON, alone, is the user's file."""
+    if not run.config.is_file():
+        return False
+    if run.checkpoint.is_file() or run.summary.is_file():
+        return True
+    try:
+        data = read_json(run.config)
+    except ValueError:
+        return False
+    return isinstance(data, dict) and RUN_CONFIG_KEYS <= data.keys()
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:

@@ -428,6 +428,23 @@ def test_a_sweep_never_reports_a_run_of_another_config(tmp_path, capsys):
     assert (moved / "summary.json").is_file()
 
 
+def test_force_moves_no_run_another_process_is_writing(tmp_path, capsys):
+    from cac.rundir import RunLock
+
+    out = tmp_path / "sweep"
+    assert main(_sweep_argv(out)) == 0
+    capsys.readouterr()
+    run = out / "runs" / "car" / "lqr" / "seed0"
+    writer = RunLock(run).acquire()  # e.g. a `cac train --out` aimed into the sweep
+    try:
+        assert main(_sweep_argv(out, "--set", "lqr.q=2.0", "--force")) == 2
+        assert "is being written by another process" in capsys.readouterr().err
+        assert json.loads((run / "config.json").read_text())["lqr"]["q"] == 1.0
+        assert not run.with_name("seed0.replaced-1").exists()
+    finally:
+        writer.release()
+
+
 def test_a_setting_the_method_never_reads_leaves_its_runs_current(tmp_path, capsys):
     out = tmp_path / "sweep"
     assert main(_sweep_argv(out)) == 0

@@ -111,7 +111,8 @@ def check_existing(jobs: Sequence[Job], force: bool = False) -> list[str]:
 
     A job whose directory holds a run (finished or not) of a different config is an error
     naming the differing fields; with ``force`` that directory is moved aside, to
-    ``DIR.replaced-K``, and the job trains afresh. Returns the directories moved aside.
+    ``DIR.replaced-K``, and the job trains afresh; none is moved while another process writes
+    one of them. Returns the directories moved aside.
     """
     stale = []
     for job in jobs:
@@ -128,11 +129,20 @@ def check_existing(jobs: Sequence[Job], force: bool = False) -> list[str]:
             f"({'; '.join(changes[:4])}{'; …' if len(changes) > 4 else ''}); use another --out, "
             "or pass --force to move those runs aside and train them again"
         )
-    moved = []
-    for job, _ in stale:
-        target = str(set_aside_path(job.out))
-        os.replace(job.out, target)
-        moved.append(target)
+    # Each run's lock is taken before any is moved: a run another process is writing is
+    # refused (that writer would go on in a directory recreated under the old name).
+    locks: list[RunLock] = []
+    try:
+        for job, _ in stale:
+            locks.append(RunLock(job.out).acquire())
+        moved = []
+        for job, _ in stale:
+            target = str(set_aside_path(job.out))
+            os.replace(job.out, target)
+            moved.append(target)
+    finally:
+        for lock in locks:
+            lock.release()
     return moved
 
 

@@ -38,12 +38,25 @@ def _modules():
         yield ".".join(parts), path
 
 
-def _imports(path: Path):
+def _imports(path: Path, module: str):
+    """Every module ``path`` imports, absolute: relative imports resolved against ``module``,
+    and ``from cac import x`` read as an import of ``cac.x``."""
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
     for node in ast.walk(ast.parse(path.read_text())):
         if isinstance(node, ast.Import):
             yield from (alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            yield node.module
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parent = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
+                base = f"{parent}.{base}" if base else parent
+            if base == "cac":
+                # ``from cac import __version__`` reads the root package, which every layer may.
+                yield from (f"cac.{a.name}" for a in node.names if not a.name.startswith("__"))
+            elif node.module is None:  # from . import x: x may be a module
+                yield from (f"{base}.{a.name}" for a in node.names)
+            else:
+                yield base
 
 
 def _violations(modules):
@@ -52,8 +65,7 @@ def _violations(modules):
         if module == "cac":
             continue  # the package root only registers the gymnasium ids and the version
         own = _layer(module)
-        for target in _imports(path):
-            # ``from cac import __version__`` reads the root package, which every layer may.
+        for target in _imports(path, module):
             if target.startswith("cac.") and _layer(target) > own:
                 found.append(f"{module} (layer {own}) imports {target} (layer {_layer(target)})")
     return found
@@ -75,4 +87,16 @@ def test_the_checker_sees_an_upward_import(tmp_path):
     bad.write_text("def f():\n    from cac.algos.loop import Trainer\n")
     assert _violations([("cac.eval.bad", bad)]) == [
         "cac.eval.bad (layer 3) imports cac.algos.loop (layer 6)"
+    ]
+
+
+def test_the_checker_sees_relative_and_root_package_imports(tmp_path):
+    bad = tmp_path / "bad.py"
+    bad.write_text(
+        "from cac import algos, __version__\nfrom ..algos import loop\nfrom .. import rl\n"
+    )
+    assert _violations([("cac.eval.bad", bad)]) == [
+        "cac.eval.bad (layer 3) imports cac.algos (layer 6)",
+        "cac.eval.bad (layer 3) imports cac.algos (layer 6)",
+        "cac.eval.bad (layer 3) imports cac.rl (layer 5)",
     ]

@@ -170,6 +170,17 @@ def test_eval_command_writes_its_own_folder_beside_the_training_one(tmp_path, ca
 
     assert main(["eval", str(run), "--bank", "validation"]) == 0
     assert f"wrote {run / 'eval-validation' / 'episodes.csv'}" in capsys.readouterr().out
+    assert summary["finished"] is True
+
+    # A run another process is writing (still training) is not scored into its directory.
+    from cac.rundir import RunLock
+
+    writer = RunLock(run).acquire()
+    try:
+        assert main(["eval", str(run), "--bank", "validation"]) == 2
+        assert "is being written by another process" in capsys.readouterr().err
+    finally:
+        writer.release()
 
     nominal = digest(out)
     for spelling in ("delay=2,noise=0.05", " noise=0.05 , delay=2.0"):

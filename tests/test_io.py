@@ -86,3 +86,23 @@ def test_csv_log_appends_instead_of_rewriting(tmp_path, monkeypatch):
         log.write(rows)
     assert not rewrites
     assert pd.read_csv(path)["iteration"].tolist() == list(range(1, 50))
+
+
+def test_atomic_write_reaches_the_disk_before_the_rename(tmp_path, monkeypatch):
+    """The new file is synced before it replaces the old one, then the directory after."""
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd):
+        events.append(("fsync", stat.S_ISDIR(os.fstat(fd).st_mode)))
+        real_fsync(fd)
+
+    def replace(src, dst):
+        events.append(("replace", None))
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    write_text(tmp_path / "a.txt", "new")
+    assert events == [("fsync", False), ("replace", None), ("fsync", True)]
+    assert (tmp_path / "a.txt").read_text() == "new"

@@ -86,8 +86,16 @@ def test_perturbation_errors_are_clear():
         parse_perturbation("noise=lots")
     with pytest.raises(ValueError, match="key=value"):
         parse_perturbation("delay")
-    with pytest.raises(ValueError, match="non-negative"):
+    with pytest.raises(ValueError, match="disturbance must be finite and >= 0"):
         Perturbation(disturbance=-1)
+    for text, message in [
+        ("disturbance=inf", "disturbance must be finite"),
+        ("noise=nan", "noise must be finite"),
+        ("mass=inf", "factor of mass must be positive and finite"),
+        ("seed=-1", "perturbation seed must be an integer in"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            parse_perturbation(text)
 
 
 @pytest.mark.parametrize(
@@ -137,6 +145,8 @@ def test_eval_perturb_and_robustness_commands(tmp_path, capsys):
     assert {p.name for p in out.iterdir()} == {"robustness.csv", "robustness.md", "robustness.png"}
     assert main(["robustness", str(run), "--vary", "wind", "--levels", "1", "--out", str(out)]) == 2
     assert "--vary takes" in capsys.readouterr().err
+    assert main(["robustness", str(run), "--vary", "delay", "--levels", "inf", "--out", str(out)])
+    assert "--levels must be finite, got inf" in capsys.readouterr().err
 
 
 def test_real_robot_draws_follow_the_stated_distribution():

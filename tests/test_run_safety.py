@@ -32,7 +32,7 @@ def test_a_directory_with_other_files_is_not_overwritten(tmp_path, capsys):
 
 def test_a_run_that_failed_before_it_started_can_be_retried(tmp_path, capsys):
     out = tmp_path / "run"
-    # A config that fails while the networks are built writes nothing at all...
+    # A config refused when it is read writes nothing at all...
     assert _train(out, "--set", "ppo.actor_hidden=[0]") == 2
     capsys.readouterr()
     assert not out.exists() or not any(out.iterdir())
@@ -117,6 +117,28 @@ def test_a_garbage_or_edited_config_is_named(tmp_path, capsys):
 def test_set_of_a_named_field_is_a_clear_error(tmp_path, capsys, flag, message):
     assert _train(tmp_path / "run", "--set", flag) == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("flag", "message"),
+    [
+        ("ppo.actor_hidden=[1.5]", "ppo.actor_hidden[0] must be an integer, got 1.5"),
+        ("ppo.critic_hidden=[-1]", "ppo.critic_hidden must hold positive integers"),
+        ("cac.dynamics.hidden=[64,0]", "cac.dynamics.hidden must hold positive integers"),
+        ("sd_lqr.hidden=[0]", "sd_lqr.hidden must hold positive integers"),
+        ('cac.metric_weights=[1,"a"]', "cac.metric_weights[1] must be a number"),
+        ("ppo.lr_actor=Infinity", "ppo.lr_actor must be finite, got inf"),
+        ("cac.cmg_warmup_target=NaN", "cac.cmg_warmup_target must be finite, got nan"),
+        ("cac.dynamics.system=pvtol", "cac.dynamics.system is the run's own system ('car')"),
+    ],
+)
+def test_a_bad_value_is_named_before_anything_is_written(tmp_path, capsys, flag, message):
+    assert main(["config", "--system", "car", "--algo", "cac", "--set", flag]) == 2
+    assert message in capsys.readouterr().err
+    out = tmp_path / "run"
+    assert _train(out, "--set", flag, algo="cac") == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists() or not any(out.iterdir())
 
 
 def test_an_integral_float_is_an_integer(tmp_path, capsys):

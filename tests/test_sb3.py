@@ -176,6 +176,29 @@ def test_ppo_trains_and_is_scored_on_the_test_bank(sb3, trained):
     assert evaluate(system, controller, bank).mauc_mean == result.mauc_mean
 
 
+def test_a_model_trained_under_vec_normalize_is_given_normalised_observations(sb3):
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+
+    venv = VecNormalize(VecMonitor(sb3.TrackingVecEnv("car", num_envs=4, seed=0)))
+    venv.reset()
+    for _ in range(20):  # statistics far from the identity's
+        venv.step(np.zeros((4, 2), dtype=np.float32))
+    model = PPO("MlpPolicy", venv, n_steps=8, batch_size=32, seed=0, device="cpu")
+    obs = TrackingEnv(make_system("car"), 3).reset(0)
+    flat = sb3._numpy(sb3.flatten(obs))
+    expected, _ = model.predict(venv.normalize_obs(flat), deterministic=True)
+    raw, _ = model.predict(flat, deterministic=True)
+    assert not np.allclose(expected, raw)
+    controller = sb3.sb3_controller(model)
+    before = venv.obs_rms.mean.copy()
+    assert np.allclose(controller(obs).numpy(), expected)
+    assert np.array_equal(venv.obs_rms.mean, before)  # scoring never updates the statistics
+    # A model loaded without its environment takes the wrapper by name.
+    named = sb3.sb3_controller(model.policy, "car", normalize=venv)
+    assert np.allclose(named(obs).numpy(), expected)
+
+
 def test_controller_needs_the_model_of_its_system(sb3, trained):
     with pytest.raises(ValueError, match=r"observes shape \(11,\), but a pvtol observation"):
         sb3.sb3_controller(trained, "pvtol")

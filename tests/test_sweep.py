@@ -428,6 +428,11 @@ def test_a_sweep_never_reports_a_run_of_another_config(tmp_path, capsys):
     assert (moved / "summary.json").is_file()
 
 
+def test_a_job_named_twice_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="a system, method or seed is named twice"):
+        plan(["car", "car"], ["ppo"], [0], "smoke", tmp_path)
+
+
 def test_force_moves_no_run_another_process_is_writing(tmp_path, capsys):
     from cac.rundir import RunLock
 

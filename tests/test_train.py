@@ -125,8 +125,16 @@ def test_a_partial_section_keeps_its_parent_fields_defaults():
 
 
 def test_too_small_a_budget_is_an_error(tmp_path):
+    from cac.algos.loop import fit_run
+    from cac.algos.presets import preset_config
+
     with pytest.raises(ValueError, match="leaves no PPO update"):
         _train(tmp_path, "tiny", "ppo", total_steps=100).train()
+    # A fitted controller's budget must hold the data its model is fitted to.
+    config = preset_config("lqr", "car", "smoke", total_steps=10)
+    with pytest.raises(ValueError, match="total_steps 10 cannot hold the dynamics data"):
+        fit_run(config, tmp_path / "lqr", progress=False, log=lambda m: None)
+    assert not (tmp_path / "lqr").exists()
 
 
 def test_train_and_eval_commands(tmp_path, capsys):

@@ -39,11 +39,27 @@ def current_umask() -> int:
     return mask
 
 
+def _sync_directory(directory: Path) -> None:
+    """Flush a directory's entries (a rename) to the disk, where the filesystem allows it."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass  # some filesystems cannot sync a directory; the rename still happened
+    finally:
+        os.close(fd)
+
+
 def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], object]) -> Path:
     """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it onto ``path``.
 
     The file gets the mode ``open()`` would give a new file, 0o666 less the umask, rather
-    than the 0o600 of the temporary file, so that colleagues can read results.
+    than the 0o600 of the temporary file, so that colleagues can read results. The file and
+    then its directory are flushed to the disk, so that a power cut leaves the old file or the
+    new one, never an empty one (a robot's computer on a battery).
     """
     path = Path(path)
     try:
@@ -58,7 +74,10 @@ def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], object]) 
         # After write, which may have put its own file there (a 0o600 one if it too saves
         # through a temporary file).
         os.chmod(tmp, 0o666 & ~current_umask())
+        with open(tmp, "rb") as handle:
+            os.fsync(handle.fileno())
         os.replace(tmp, path)
+        _sync_directory(path.parent)
     except OSError as e:
         tmp.unlink(missing_ok=True)
         raise OSError(e.errno, f"could not write {path}: {e.strerror or e}") from None

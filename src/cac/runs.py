@@ -66,8 +66,23 @@ def evaluate_run(
     perturbed; see :mod:`cac.eval.perturb`. With ``write`` the tables, the tracking plot and
     this summary (as ``summary.json``) go to ``run_dir/eval-BANK/`` (a perturbed plant:
     ``eval-BANK-perturbed-SPEC/``, see :meth:`cac.rundir.RunPaths.command_evaluation`), which
-    the summary names as ``out``; the ``test/`` that training wrote is never touched.
+    the summary names as ``out``; the ``test/`` that training wrote is never touched. Writing
+    holds the run's lock: a run that is still training is refused, not scored on a policy it
+    is about to replace. ``finished`` says whether the run had ended (``summary.json``); a
+    killed run is scored on the best policy it saved.
     """
+    run = RunPaths.of(run_dir)
+    lock = RunLock(run.root).acquire() if write and run.root.is_dir() else None
+    try:
+        return _evaluate(run_dir, bank, write, perturbation)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _evaluate(
+    run_dir: str | Path, bank: str, write: bool, perturbation: Perturbation | None
+) -> dict[str, Any]:
     run = RunPaths.of(run_dir)
     config = load_run_config(run_dir)
     system = make_system(config.system)
@@ -86,6 +101,7 @@ def evaluate_run(
             + (f" ({spec})" if spec else ""),
         ),
         "run": str(run_dir),
+        "finished": run.summary.is_file(),
     }
     if out is not None:
         summary["out"] = str(out)

@@ -6,6 +6,7 @@ import ast
 import dataclasses
 import inspect
 import itertools
+import math
 import re
 import textwrap
 import types
@@ -16,6 +17,7 @@ from typing import Any
 from cac.algos.fit_dynamics import DynamicsConfig
 from cac.certificates.losses import CCMLossConfig
 from cac.control.lqr import LQRConfig
+from cac.models.mlp import check_widths
 from cac.rl.ppo import PPOConfig
 from cac.sim.tracking import check_seed
 from cac.systems import check_system
@@ -170,6 +172,7 @@ class C3MConfig:
     """C3M's structured W (as ``cac.structured_metric``)."""
 
     def __post_init__(self) -> None:
+        check_widths("c3m.hidden", self.hidden)
         if not self.lr > 0:
             raise ValueError(f"c3m.lr must be positive, got {self.lr}")
         for name in ("batch", "grad_steps", "width"):
@@ -195,6 +198,7 @@ class SDLQRConfig:
     """Control weight: R = r·I."""
 
     def __post_init__(self) -> None:
+        check_widths("sd_lqr.hidden", self.hidden)
         if self.steps < 1 or self.batch < 1:
             raise ValueError("sd_lqr.steps and sd_lqr.batch must be at least 1")
         for name in ("lr", "q", "r"):
@@ -309,7 +313,8 @@ def _coerce(hint: Any, raw: Any, name: str) -> Any:
     if origin is tuple:
         if not isinstance(raw, (list, tuple)):
             raise ValueError(f"config field {name} must be a list")
-        return tuple(raw)
+        item = typing.get_args(hint)[0]  # tuple[X, ...]
+        return tuple(_coerce(item, v, f"{name}[{i}]") for i, v in enumerate(raw))
     if origin in (typing.Union, types.UnionType) or origin is typing.Literal:
         return raw
     if hint is bool:
@@ -326,6 +331,8 @@ def _coerce(hint: Any, raw: Any, name: str) -> Any:
     if hint is float:
         if isinstance(raw, bool) or not isinstance(raw, (int, float)):
             raise ValueError(f"config field {name} must be a number, got {raw!r}")
+        if not math.isfinite(raw):
+            raise ValueError(f"config field {name} must be finite, got {raw!r}")
         return float(raw)
     if hint is str and not isinstance(raw, str):
         raise ValueError(f"config field {name} must be a string, got {raw!r}")

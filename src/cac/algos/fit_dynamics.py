@@ -20,6 +20,7 @@ from tqdm.auto import tqdm
 
 from cac.io import atomic_write, write_json
 from cac.models.dynamics import DynamicsModel, LearnedSystem
+from cac.models.mlp import check_widths
 from cac.sim.references import uniform
 from cac.sim.step_rule import euler_step
 from cac.sim.tracking import TrackingEnv, check_seed
@@ -54,6 +55,7 @@ class DynamicsConfig:
 
     def __post_init__(self) -> None:
         check_seed(self.seed, "seed")
+        check_widths("hidden", self.hidden)
         for name in ("train_transitions", "heldout_transitions", "num_envs", "batch_size", "steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")

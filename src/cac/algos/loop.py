@@ -159,14 +159,20 @@ def fit_model(config: TrainConfig, progress: bool) -> tuple[FitResult, LearnedSy
     return result, learned, sim.steps_taken, time.perf_counter() - start
 
 
-def check_budget(config: TrainConfig, fits_dynamics: bool) -> None:
-    """Refuse, before anything is written, a budget that cannot hold one update."""
+def check_budget(config: TrainConfig, fits_dynamics: bool, rollouts: bool = True) -> None:
+    """Refuse, before anything is written, a budget that cannot hold the dynamics data (where
+    the method fits a model) and, for a method trained on rollouts, one update."""
     dyn = config.cac.dynamics
     data = dyn.train_transitions + dyn.heldout_transitions if fits_dynamics else 0
-    if config.total_steps < data + config.steps_per_update:
+    if rollouts and config.total_steps < data + config.steps_per_update:
         raise ValueError(
             f"total_steps {config.total_steps} leaves no PPO update: the dynamics data takes at "
             f"least {data} steps and one update {config.steps_per_update}"
+        )
+    if config.total_steps < data:
+        raise ValueError(
+            f"total_steps {config.total_steps} cannot hold the dynamics data: at least {data} "
+            "steps (cac.dynamics.train_transitions + heldout_transitions)"
         )
 
 
@@ -340,8 +346,10 @@ class Trainer:
             from torch.utils.tensorboard import SummaryWriter
         except ImportError:
             return None
-        # purge_step drops events a killed run wrote after its last checkpoint.
-        return SummaryWriter(str(self.run.tensorboard), purge_step=self.state.env_steps)
+        # purge_step drops the events a killed run wrote after its last checkpoint; those at
+        # the checkpoint's own step are the checkpoint's rows, which a resumed run never logs
+        # again, so they stay.
+        return SummaryWriter(str(self.run.tensorboard), purge_step=self.state.env_steps + 1)
 
     def _save_checkpoint(self) -> None:
         s = self.state
@@ -566,6 +574,7 @@ def fit_run(
     cls = algorithm_class(config.algo)
     if not issubclass(cls, FittedAlgorithm):
         raise ValueError(f"{config.algo} is trained on rollouts; use cac.algos.train")
+    check_budget(config, cls.fits_dynamics, rollouts=False)
     run = RunPaths.of(out)
     system = make_system(config.system)
     algorithm = cls(config, system, {})

@@ -120,6 +120,8 @@ def _overrides(name: str, system: str) -> dict[str, Any]:
 
 NAMED = ("system", "algo", "preset", "seed")
 """Fields chosen by their own argument, never by a dotted override."""
+DERIVED = ("cac.dynamics.system", "cac.dynamics.seed")
+"""Fields :class:`~cac.algos.config.TrainConfig` sets to the run's system and seed."""
 
 
 def preset_config(
@@ -131,6 +133,14 @@ def preset_config(
     algorithm_class(algo)
     check_overrides(overrides)
     check_system(system)
+    # The learned model is fitted on the run's system, from its seed: those fields follow the
+    # run's (a config printed by ``cac config`` gives them back unchanged).
+    for key, own in zip(DERIVED, (system, seed), strict=True):
+        if key in overrides and overrides[key] != own:
+            raise ValueError(
+                f"{key} is the run's own {key.rsplit('.', 1)[1]} ({own!r}); it cannot be set "
+                f"to {overrides[key]!r}"
+            )
     base = TrainConfig(system=system, algo=algo, preset=name, seed=check_seed(seed))
     values = {**_overrides(name, system), **overrides}
     return replace(base, values)

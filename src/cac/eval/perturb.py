@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 
 from cac.eval.controllers import Controller
-from cac.sim.tracking import Observation
+from cac.sim.tracking import Observation, check_seed
 from cac.systems.base import ControlAffineSystem
 
 DISTURBANCE_KINDS = ("uniform", "sinusoid")
@@ -38,8 +38,11 @@ class Perturbation:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if not self.disturbance >= 0 or not self.noise >= 0:
-            raise ValueError("perturbation disturbance and noise must be non-negative")
+        for name in ("disturbance", "noise"):
+            value = getattr(self, name)
+            if not 0 <= value < math.inf:
+                raise ValueError(f"perturbation {name} must be finite and >= 0, got {value}")
+        check_seed(self.seed, "perturbation seed")
         if self.kind not in DISTURBANCE_KINDS:
             raise ValueError(
                 f"unknown disturbance kind {self.kind!r}; choose one of: "
@@ -48,8 +51,10 @@ class Perturbation:
         if self.delay < 0:
             raise ValueError(f"perturbation delay must be >= 0, got {self.delay}")
         for name, factor in self.params.items():
-            if not factor > 0:
-                raise ValueError(f"perturbation factor of {name} must be positive, got {factor}")
+            if not 0 < factor < math.inf:
+                raise ValueError(
+                    f"perturbation factor of {name} must be positive and finite, got {factor}"
+                )
 
     @property
     def is_nominal(self) -> bool:

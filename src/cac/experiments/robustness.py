@@ -6,6 +6,7 @@ over seeds, and two runs of one (system, method, seed, preset, budget) are refus
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,8 @@ ROW = ["system", "method", "preset", "total_steps"]
 
 
 def _spec(vary: str, level: float, base: str) -> str:
+    if not math.isfinite(level):
+        raise ValueError(f"--levels must be finite, got {level}")
     if vary in ("disturbance", "noise"):
         entry = f"{vary}={level}"
     elif vary == "delay":

@@ -16,12 +16,11 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import sys
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, BrokenExecutor, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
@@ -91,7 +90,13 @@ def plan(
         for method in methods
         for seed in seeds
     ]
+    seen: set[str] = set()
     for job in jobs:
+        if job.out in seen:
+            raise ValueError(
+                f"two jobs would train into {job.out}: a system, method or seed is named twice"
+            )
+        seen.add(job.out)
         job.config()  # every config is valid before any job starts
     return jobs
 
@@ -478,8 +483,11 @@ def _start_worker(parent: int, reports: Any) -> None:
 
 
 def _run_reporting(jobs: list[Job]) -> list[dict[str, Any]]:
-    """:func:`run_jobs` in a local worker, its progress put on the sweep's queue."""
+    """:func:`run_jobs` in a local worker, its progress put on the sweep's queue: first
+    ``(out, None)`` for each job, which says that this worker holds it, then its env-steps."""
     reports = _REPORTS
+    for job in jobs:
+        reports.put((job.out, None))
 
     def hook(out: str) -> Callable[[int], None]:
         return lambda steps: reports.put((out, steps))
@@ -490,43 +498,83 @@ def _run_reporting(jobs: list[Job]) -> list[dict[str, Any]]:
 def _local(
     groups: list[list[Job]], workers: int, on_report: Callable[[str, int], None]
 ) -> Iterable[dict[str, Any]]:
+    """The groups' records from a local pool of ``workers`` processes.
+
+    A worker that dies (killed by the system, e.g. out of memory) breaks the pool: the groups
+    that a worker had taken are recorded as failed (a rerun of the sweep resumes them from
+    their checkpoints) and the groups that none had are run in a new pool, once: a group that
+    breaks a second pool before any report is recorded as failed too.
+    """
     # spawn: a fresh interpreter per worker, so no torch thread pool is inherited by fork.
     # Workers read the thread variables at start-up; the caller's are restored afterwards.
     saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
     os.environ.update(dict.fromkeys(saved, "1"))
     context = get_context("spawn")
-    # A plain queue handed to each worker as it starts: a Manager's queue would need a server
-    # process, which would outlive a killed sweep.
-    reports = context.Queue()
-
-    def drain() -> None:
-        while True:
-            try:
-                out, steps = reports.get_nowait()
-            except queue.Empty:
-                return
-            on_report(out, steps)
-
+    started: set[str] = set()
+    tries = [0] * len(groups)
     try:
-        with ProcessPoolExecutor(
-            max_workers=workers,
-            mp_context=context,
-            initializer=_start_worker,
-            initargs=(os.getpid(), reports),
-        ) as pool:
-            pending = {pool.submit(_run_reporting, group) for group in groups}
-            while pending:
-                done, pending = wait(pending, timeout=REPORT_SECONDS, return_when=FIRST_COMPLETED)
-                drain()
-                for future in done:
-                    yield from future.result()
+        todo = list(range(len(groups)))
+        while todo:
+            # A plain queue handed to each worker as it starts (a Manager's queue would need a
+            # server process, which would outlive a killed sweep), without a feeder thread: a
+            # report is in the pipe once put, so the start of a job whose worker is killed
+            # right after is known. A new one per pool, as a killed writer may hold its lock.
+            reports = context.SimpleQueue()
+
+            def drain(reports: Any = reports) -> None:
+                while not reports.empty():
+                    out, steps = reports.get()
+                    started.add(out)
+                    if steps is not None:
+                        on_report(out, steps)
+
+            broken = []
+            try:
+                with ProcessPoolExecutor(
+                    max_workers=workers,
+                    mp_context=context,
+                    initializer=_start_worker,
+                    initargs=(os.getpid(), reports),
+                ) as pool:
+                    futures = {pool.submit(_run_reporting, groups[i]): i for i in todo}
+                    pending = set(futures)
+                    while pending:
+                        done, pending = wait(
+                            pending, timeout=REPORT_SECONDS, return_when=FIRST_COMPLETED
+                        )
+                        drain()
+                        for future in done:
+                            try:
+                                records = future.result()
+                            except BrokenExecutor:
+                                broken.append(futures[future])
+                                continue
+                            yield from records
+            finally:
+                reports.close()
+            todo = []
+            for i in broken:
+                tries[i] += 1
+                if tries[i] > 1 or any(job.out in started for job in groups[i]):
+                    yield from (_died(job) for job in groups[i])
+                else:
+                    todo.append(i)
     finally:
-        reports.close()
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+
+def _died(job: Job) -> dict[str, Any]:
+    """The record of a job whose worker process died under it."""
+    return {
+        **asdict(job),
+        "status": "failed",
+        "error": "the worker process training it died (killed by the system, e.g. out of "
+        "memory); rerun the sweep to resume it from its last checkpoint",
+    }
 
 
 def _ray(groups: list[list[Job]], workers: int, address: str | None) -> Iterable[dict[str, Any]]:

@@ -36,7 +36,7 @@ from cac.systems import ControlAffineSystem, make_system
 try:
     from stable_baselines3.common.base_class import BaseAlgorithm
     from stable_baselines3.common.policies import BasePolicy
-    from stable_baselines3.common.vec_env import VecEnv
+    from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecNormalize
     from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
 except ImportError:
     raise ImportError(
@@ -176,11 +176,17 @@ class SB3Controller:
 
     Scores an SB3 model on the same banks, with the same MAUC, as every other controller
     (:func:`cac.eval.harness.evaluate`). The model must take the flat observation of
-    :class:`TrackingVecEnv` for ``system``; SB3 clips its actions to the δu box.
+    :class:`TrackingVecEnv` for ``system``, normalised by ``normalize`` (a ``VecNormalize``
+    whose statistics it was trained under, never updated here) where given; SB3 clips its
+    actions to the δu box.
     """
 
     def __init__(
-        self, model: BaseAlgorithm | BasePolicy, system: ControlAffineSystem, deterministic: bool
+        self,
+        model: BaseAlgorithm | BasePolicy,
+        system: ControlAffineSystem,
+        deterministic: bool,
+        normalize: VecNormalize | None = None,
     ) -> None:
         expected = flat_observation_space(system).shape
         got = model.observation_space.shape
@@ -189,10 +195,13 @@ class SB3Controller:
                 f"the SB3 model observes shape {got}, but a {system.name} observation "
                 f"[x, x_ref, u_ref, t] has shape {expected}"
             )
-        self.model, self.deterministic = model, deterministic
+        self.model, self.deterministic, self.normalize = model, deterministic, normalize
 
     def __call__(self, obs: Observation) -> Tensor:
-        actions, _ = self.model.predict(_numpy(flatten(obs)), deterministic=self.deterministic)
+        flat = _numpy(flatten(obs))
+        if self.normalize is not None:
+            flat = cast(np.ndarray, self.normalize.normalize_obs(flat))
+        actions, _ = self.model.predict(flat, deterministic=self.deterministic)
         return torch.as_tensor(actions, dtype=obs.x.dtype)
 
 
@@ -200,17 +209,37 @@ def sb3_controller(
     model: BaseAlgorithm | BasePolicy,
     system: str | ControlAffineSystem | None = None,
     deterministic: bool = True,
+    normalize: VecNormalize | None = None,
 ) -> SB3Controller:
-    """``model`` as a controller; ``system`` defaults to that of the model's TrackingVecEnv."""
+    """``model`` as a controller; ``system`` defaults to that of the model's TrackingVecEnv.
+
+    A model trained under ``VecNormalize`` sees normalised observations: that wrapper of its
+    environment is found and applied (with its statistics frozen), or pass ``normalize``
+    (e.g. ``VecNormalize.load(path, venv)``) for a model loaded without its environment.
+    """
+    env = model.get_env() if isinstance(model, BaseAlgorithm) else None
+    if normalize is None and env is not None:
+        normalize = _find_normalize(env)
     if system is None:
-        env = model.get_env() if isinstance(model, BaseAlgorithm) else None
         env = None if env is None else env.unwrapped  # through VecMonitor, VecNormalize, ...
         if not isinstance(env, TrackingVecEnv):
             raise ValueError("name the system: the model was not trained on a TrackingVecEnv")
         system = env.system
     elif isinstance(system, str):
         system = make_system(system)
-    return SB3Controller(model, system, deterministic)
+    if normalize is not None and not normalize.norm_obs:
+        normalize = None
+    return SB3Controller(model, system, deterministic, normalize)
+
+
+def _find_normalize(env: VecEnv) -> VecNormalize | None:
+    """The ``VecNormalize`` among ``env``'s wrappers, if any."""
+    while True:
+        if isinstance(env, VecNormalize):
+            return env
+        if not isinstance(env, VecEnvWrapper):
+            return None
+        env = env.venv
 
 
 def _numpy(t: Tensor) -> np.ndarray:

@@ -8,6 +8,13 @@ from collections.abc import Sequence
 from torch import nn
 
 
+def check_widths(name: str, hidden: Sequence[int]) -> None:
+    """Refuse hidden layer widths that are not positive integers, naming the config field."""
+    for width in hidden:
+        if isinstance(width, bool) or not isinstance(width, int) or width < 1:
+            raise ValueError(f"{name} must hold positive integers (layer widths), got {hidden}")
+
+
 def mlp(
     inputs: int, hidden: Sequence[int], outputs: int, activation: type[nn.Module] = nn.Tanh
 ) -> nn.Sequential:

@@ -18,6 +18,7 @@ from typing import Any, NamedTuple, cast
 import torch
 from torch import Tensor
 
+from cac.models.mlp import check_widths
 from cac.models.policy import Critic, FeedbackPolicy, GaussianPolicy
 from cac.rl.gae import gae
 from cac.rl.stack import LearnerStack
@@ -72,6 +73,8 @@ class PPOConfig:
                 raise ValueError(f"ppo.{name} must lie in [0, 1], got {getattr(self, name)}")
         if not self.entropy_coef >= 0:
             raise ValueError(f"ppo.entropy_coef must be non-negative, got {self.entropy_coef}")
+        check_widths("ppo.actor_hidden", self.actor_hidden)
+        check_widths("ppo.critic_hidden", self.critic_hidden)
 
 
 def _gaussian_log_prob(actions: Tensor, mean: Tensor, log_std: Tensor) -> Tensor:

@@ -105,6 +105,17 @@ def test_fit_dynamics_json(tmp_path, capsys):
     assert (out / "model.pt").read_bytes() == model
     assert main([*argv, "--seed", "1", "--force"]) == 0
     assert (out / "model.pt").read_bytes() != model
+    # A training run's directory is refused even with --force.
+    from cac.algos.config import to_dict
+    from cac.algos.presets import preset_config
+
+    run = tmp_path / "run"
+    run.mkdir()
+    config = json.dumps(to_dict(preset_config("cac", "turtlebot", "smoke")))
+    (run / "config.json").write_text(config)
+    assert main([*argv[:4], str(run), *argv[5:], "--force"]) == 2
+    assert "holds a training run" in capsys.readouterr().err
+    assert (run / "config.json").read_text() == config
 
 
 def test_certify_report_with_and_without_policy(tmp_path, capsys):

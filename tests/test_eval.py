@@ -181,6 +181,15 @@ def test_eval_command_writes_its_own_folder_beside_the_training_one(tmp_path, ca
         assert "is being written by another process" in capsys.readouterr().err
     finally:
         writer.release()
+    # Evaluations share the lock with each other, and keep a writer out while they hold it.
+    other = RunLock(run, shared=True).acquire()
+    try:
+        assert main(["eval", str(run), "--bank", "validation"]) == 0
+        capsys.readouterr()
+        with pytest.raises(RuntimeError, match=r"written by another process \(an evaluation\)"):
+            RunLock(run).acquire()
+    finally:
+        other.release()
 
     nominal = digest(out)
     for spelling in ("delay=2,noise=0.05", " noise=0.05 , delay=2.0"):
@@ -191,6 +200,11 @@ def test_eval_command_writes_its_own_folder_beside_the_training_one(tmp_path, ca
     assert digest(out) == nominal  # a perturbed evaluation has its own folder
     runs, unfinished = find_runs(tmp_path)
     assert [r.path for r in runs] == [run] and unfinished == []
+
+    # A run killed before its end is scored on the best policy it saved, and says so.
+    (run / "summary.json").unlink()
+    assert main(["eval", str(run), "--bank", "validation", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["finished"] is False
 
 
 def test_report_completes_the_figure_tables_of_an_older_run(tmp_path):

@@ -136,8 +136,9 @@ def test_sweep_runs_a_module_class_job_in_a_worker(own_robot, capsys):
 @pytest.mark.slow
 def test_a_worker_that_dies_fails_its_jobs_and_the_sweep_goes_on(own_robot, capsys):
     """A worker killed under a job (here it exits when the job first evaluates its system, as
-    an out-of-memory kill would end it) breaks the pool: that job is recorded as failed and
-    the jobs no worker had taken run in a new pool."""
+    an out-of-memory kill would end it) breaks the pool, which ends the other worker too: the
+    job whose own worker died twice is recorded as failed, and the other job, ended with it,
+    runs again and finishes."""
     (own_robot / "dying.py").write_text(
         readme_robot()
         + """
@@ -154,14 +155,16 @@ class Dying(MyRobot):
 """
     )
     argv = ["sweep", "--systems", "dying:Dying,car", "--algos", "lqr", "--seeds", "1"]
-    assert main([*argv, "--preset", "smoke", "--out", "sweep", "--workers", "1", "--json"]) == 1
+    try:
+        assert main([*argv, "--preset", "smoke", "--out", "sweep", "--workers", "2", "--json"]) == 1
+    finally:
+        sys.modules.pop("dying", None)
     assert _json(capsys)["done"] == 1
     records = json.loads((own_robot / "sweep" / "sweep.json").read_text())["results"]
     status = {r["system"]: (r["status"], r.get("error", "")) for r in records}
     assert status["car"] == ("done", "")
     assert status["dying:Dying"][0] == "failed"
     assert "worker process training it died" in status["dying:Dying"][1]
-    sys.modules.pop("dying", None)
 
 
 def test_presets_give_a_system_of_yours_the_car_budgets(own_robot):

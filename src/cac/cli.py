@@ -122,7 +122,8 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
 
 def cmd_fit_dynamics(args: argparse.Namespace) -> int:
     from cac.algos.fit_dynamics import DynamicsConfig, fit_and_report, save_dynamics
-    from cac.rundir import RunLock, is_own_file
+    from cac.algos.loop import holds_run_config
+    from cac.rundir import RunLock, RunPaths, is_own_file
 
     config = DynamicsConfig(
         system=args.system,
@@ -132,15 +133,19 @@ def cmd_fit_dynamics(args: argparse.Namespace) -> int:
         heldout_transitions=max(1, args.transitions // 10),
     )
     out = Path(args.out)
-    held = sorted(p.name for p in out.iterdir() if not is_own_file(p.name)) if out.is_dir() else []
-    if held and not args.force:
-        shown = ", ".join(held[:5]) + (", …" if len(held) > 5 else "")
-        raise ValueError(
-            f"{out} is not empty ({shown}); choose another --out, or pass --force to "
-            "replace a model there"
-        )
     lock = RunLock(out).acquire()
     try:
+        if holds_run_config(RunPaths.of(out)):
+            raise ValueError(
+                f"{out} holds a training run; a run keeps its model in {out / 'dynamics'}"
+            )
+        held = sorted(p.name for p in out.iterdir() if not is_own_file(p.name))
+        if held and not args.force:
+            shown = ", ".join(held[:5]) + (", …" if len(held) > 5 else "")
+            raise ValueError(
+                f"{out} is not empty ({shown}); choose another --out, or pass --force to "
+                "replace a model there"
+            )
         result = fit_and_report(config, progress=not args.json)
         save_dynamics(out, config, result)
     finally:
@@ -644,7 +649,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--force",
         action="store_true",
-        help="write into an --out directory that holds files (a model there is replaced)",
+        help="write into an --out directory that holds files (a model there is replaced; "
+        "never a training run's directory)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_fit_dynamics)

@@ -107,11 +107,13 @@ class RunLock:
     """One writer per run directory: an exclusive ``flock`` on ``ROOT/.lock``.
 
     The operating system releases it when the holder exits, however it exits, so a killed run
-    never leaves a stale lock behind.
+    never leaves a stale lock behind. A ``shared`` lock (``cac eval`` writing its own folder)
+    may be held by several processes at once, never while a writer holds the exclusive one.
     """
 
-    def __init__(self, root: str | Path) -> None:
+    def __init__(self, root: str | Path, shared: bool = False) -> None:
         self.path = Path(root) / ".lock"
+        self.shared = shared
         self._file: IO[str] | None = None
 
     def acquire(self) -> RunLock:
@@ -120,24 +122,28 @@ class RunLock:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         handle = open(self.path, "a+")  # held until release()
         try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(handle, (fcntl.LOCK_SH if self.shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
         except BlockingIOError:
             handle.seek(0)
-            holder = handle.read().strip() or "unknown"
+            holder = handle.read().strip()
             handle.close()
+            by = f"pid {holder}" if holder else "an evaluation"
             raise RuntimeError(
-                f"{self.path.parent} is being written by another process (pid {holder}); "
+                f"{self.path.parent} is being written by another process ({by}); "
                 "one writer per run directory"
             ) from None
-        handle.seek(0)
-        handle.truncate()
-        handle.write(f"{os.getpid()}\n")
-        handle.flush()
+        if not self.shared:  # the holder's pid, for the message above; a reader leaves none
+            handle.seek(0)
+            handle.truncate()
+            handle.write(f"{os.getpid()}\n")
+            handle.flush()
         self._file = handle
         return self
 
     def release(self) -> None:
         if self._file is not None:
+            if not self.shared:
+                self._file.truncate(0)  # no writer now
             self._file.close()  # closing the descriptor drops the flock
             self._file = None
 

@@ -67,12 +67,12 @@ def evaluate_run(
     this summary (as ``summary.json``) go to ``run_dir/eval-BANK/`` (a perturbed plant:
     ``eval-BANK-perturbed-SPEC/``, see :meth:`cac.rundir.RunPaths.command_evaluation`), which
     the summary names as ``out``; the ``test/`` that training wrote is never touched. Writing
-    holds the run's lock: a run that is still training is refused, not scored on a policy it
-    is about to replace. ``finished`` says whether the run had ended (``summary.json``); a
-    killed run is scored on the best policy it saved.
+    holds the run's lock, shared with other evaluations: a run that is still training is
+    refused, not scored on a policy it is about to replace. ``finished`` says whether the run
+    had ended (``summary.json``); a killed run is scored on the best policy it saved.
     """
     run = RunPaths.of(run_dir)
-    lock = RunLock(run.root).acquire() if write and run.root.is_dir() else None
+    lock = RunLock(run.root, shared=True).acquire() if write and run.root.is_dir() else None
     try:
         return _evaluate(run_dir, bank, write, perturbation)
     finally:

@@ -75,7 +75,7 @@ def prepare_run_dir(
 
     Temporary files a killed writer left behind are removed once the lock is held.
     """
-    if run.root.is_dir() and not _holds_run_config(run) and not force:
+    if run.root.is_dir() and not holds_run_config(run) and not force:
         foreign = sorted(p.name for p in run.root.iterdir() if not is_own_file(p.name))
         if foreign:
             shown = ", ".join(foreign[:5]) + (", …" if len(foreign) > 5 else "")
@@ -111,7 +111,7 @@ RUN_CONFIG_KEYS = frozenset({"system", "algo", "preset", "seed", "total_steps"})
 """Top-level keys every saved :class:`TrainConfig` has, whatever version wrote it."""
 
 
-def _holds_run_config(run: RunPaths) -> bool:
+def holds_run_config(run: RunPaths) -> bool:
     """Whether ``config.json`` is a run's: a config with a :class:`TrainConfig`'s keys, or any
     config beside a checkpoint or summary (a damaged run config, which resuming names). Another
     tool's ``config.json``, or text that is not JSON, alone, is the user's file."""

@@ -483,14 +483,15 @@ def _start_worker(parent: int, reports: Any) -> None:
 
 
 def _run_reporting(jobs: list[Job]) -> list[dict[str, Any]]:
-    """:func:`run_jobs` in a local worker, its progress put on the sweep's queue: first
-    ``(out, None)`` for each job, which says that this worker holds it, then its env-steps."""
-    reports = _REPORTS
+    """:func:`run_jobs` in a local worker, its progress put on the sweep's queue as (job's out,
+    env-steps, worker's pid): first with env-steps None for each job, which says that this
+    worker holds it."""
+    reports, pid = _REPORTS, os.getpid()
     for job in jobs:
-        reports.put((job.out, None))
+        reports.put((job.out, None, pid))
 
     def hook(out: str) -> Callable[[int], None]:
-        return lambda steps: reports.put((out, steps))
+        return lambda steps: reports.put((out, steps, pid))
 
     return run_jobs(jobs, [hook(job.out) for job in jobs])
 
@@ -500,62 +501,80 @@ def _local(
 ) -> Iterable[dict[str, Any]]:
     """The groups' records from a local pool of ``workers`` processes.
 
-    A worker that dies (killed by the system, e.g. out of memory) breaks the pool: the groups
-    that a worker had taken are recorded as failed (a rerun of the sweep resumes them from
-    their checkpoints) and the groups that none had are run in a new pool, once: a group that
-    breaks a second pool before any report is recorded as failed too.
+    A worker that dies (killed by the system, e.g. out of memory) breaks the pool, and the
+    pool ends its other workers with it. Every group runs again in a new pool, resuming from
+    its checkpoints, except a group whose own worker died for the second time: that one is
+    recorded as failed (a rerun of the sweep resumes it). Where the pool cannot tell which
+    worker died, every group a worker held counts as one whose worker died; a pool that
+    broke before any worker took a group fails the groups it had.
     """
     # spawn: a fresh interpreter per worker, so no torch thread pool is inherited by fork.
     # Workers read the thread variables at start-up; the caller's are restored afterwards.
     saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
     os.environ.update(dict.fromkeys(saved, "1"))
     context = get_context("spawn")
-    started: set[str] = set()
-    tries = [0] * len(groups)
+    deaths = [0] * len(groups)
     try:
         todo = list(range(len(groups)))
         while todo:
             # A plain queue handed to each worker as it starts (a Manager's queue would need a
             # server process, which would outlive a killed sweep), without a feeder thread: a
-            # report is in the pipe once put, so the start of a job whose worker is killed
-            # right after is known. A new one per pool, as a killed writer may hold its lock.
+            # report is in the pipe once put, so the group of a worker killed right after it
+            # took it is known. A new one per pool, as a killed writer may hold its lock.
             reports = context.SimpleQueue()
+            taken: dict[str, int] = {}  # job's out → the pid of the worker that took it
 
-            def drain(reports: Any = reports) -> None:
+            def drain(reports: Any = reports, taken: dict[str, int] = taken) -> None:
                 while not reports.empty():
-                    out, steps = reports.get()
-                    started.add(out)
+                    out, steps, pid = reports.get()
+                    taken[out] = pid
                     if steps is not None:
                         on_report(out, steps)
 
-            broken = []
+            broken: list[int] = []
+            finished = False
+            pool = ProcessPoolExecutor(
+                max_workers=workers,
+                mp_context=context,
+                initializer=_start_worker,
+                initargs=(os.getpid(), reports),
+            )
+            # CPython's own map of the pool's workers (not public API), kept past the pool's
+            # shutdown, which drops it: their exit codes say which worker died first.
+            processes = getattr(pool, "_processes", None)
             try:
-                with ProcessPoolExecutor(
-                    max_workers=workers,
-                    mp_context=context,
-                    initializer=_start_worker,
-                    initargs=(os.getpid(), reports),
-                ) as pool:
-                    futures = {pool.submit(_run_reporting, groups[i]): i for i in todo}
-                    pending = set(futures)
-                    while pending:
-                        done, pending = wait(
-                            pending, timeout=REPORT_SECONDS, return_when=FIRST_COMPLETED
-                        )
-                        drain()
-                        for future in done:
-                            try:
-                                records = future.result()
-                            except BrokenExecutor:
-                                broken.append(futures[future])
-                                continue
-                            yield from records
+                futures = {pool.submit(_run_reporting, groups[i]): i for i in todo}
+                pending = set(futures)
+                while pending:
+                    done, pending = wait(
+                        pending, timeout=REPORT_SECONDS, return_when=FIRST_COMPLETED
+                    )
+                    drain()
+                    for future in sorted(done, key=futures.__getitem__):
+                        try:
+                            records = future.result()
+                        except BrokenExecutor:
+                            broken.append(futures[future])
+                            continue
+                        finished = True
+                        yield from records
+            except BaseException:
+                # The consumer stopped (an error, an interrupt): end the workers now; waiting
+                # would run every queued job with nobody draining their reports.
+                pool.shutdown(wait=False, cancel_futures=True)
+                for process in list((processes or {}).values()):
+                    process.terminate()
+                raise
+            else:
+                pool.shutdown(wait=True)
             finally:
                 reports.close()
+            dead = _died_of_their_own(processes)
             todo = []
-            for i in broken:
-                tries[i] += 1
-                if tries[i] > 1 or any(job.out in started for job in groups[i]):
+            for i in sorted(broken):
+                pids = {taken[job.out] for job in groups[i] if job.out in taken}
+                deaths[i] += bool(pids & dead if dead is not None else pids)
+                if deaths[i] > 1 or not (taken or finished):
                     yield from (_died(job) for job in groups[i])
                 else:
                     todo.append(i)
@@ -567,13 +586,30 @@ def _local(
                 os.environ[k] = v
 
 
+def _died_of_their_own(processes: Any) -> set[int] | None:
+    """The pids of a broken pool's workers (``processes``: pid → Process, all joined) that died
+    otherwise than by the SIGTERM with which the pool ends the others; None where the pool did
+    not keep them."""
+    import signal
+
+    if not isinstance(processes, dict):
+        return None
+    return {
+        pid
+        for pid, process in processes.items()
+        if process.exitcode not in (None, 0, -signal.SIGTERM)
+    }
+
+
 def _died(job: Job) -> dict[str, Any]:
-    """The record of a job whose worker process died under it."""
+    """The record of a job whose worker process died under it (twice)."""
     return {
         **asdict(job),
         "status": "failed",
         "error": "the worker process training it died (killed by the system, e.g. out of "
         "memory); rerun the sweep to resume it from its last checkpoint",
+        "traceback": None,
+        "seconds": 0.0,
     }
 
 

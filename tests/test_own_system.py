@@ -159,10 +159,13 @@ class Dying(MyRobot):
         assert main([*argv, "--preset", "smoke", "--out", "sweep", "--workers", "2", "--json"]) == 1
     finally:
         sys.modules.pop("dying", None)
-    assert _json(capsys)["done"] == 1
+    assert _json(capsys)["failed"] == 1
     records = json.loads((own_robot / "sweep" / "sweep.json").read_text())["results"]
     status = {r["system"]: (r["status"], r.get("error", "")) for r in records}
-    assert status["car"] == ("done", "")
+    # The car job finishes: in the first pool if its result came back before the pool broke,
+    # else in a later one (then as "skipped" where it had finished but its result was lost).
+    assert status["car"][0] in ("done", "resumed", "skipped")
+    assert (own_robot / "sweep" / "runs" / "car" / "lqr" / "seed0" / "summary.json").is_file()
     assert status["dying:Dying"][0] == "failed"
     assert "worker process training it died" in status["dying:Dying"][1]
 

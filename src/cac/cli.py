@@ -123,7 +123,7 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
 def cmd_fit_dynamics(args: argparse.Namespace) -> int:
     from cac.algos.fit_dynamics import DynamicsConfig, fit_and_report, save_dynamics
     from cac.algos.loop import holds_run_config
-    from cac.rundir import RunLock, RunPaths, is_own_file
+    from cac.rundir import RunLock, RunPaths, user_files
 
     config = DynamicsConfig(
         system=args.system,
@@ -139,9 +139,8 @@ def cmd_fit_dynamics(args: argparse.Namespace) -> int:
             raise ValueError(
                 f"{out} holds a training run; a run keeps its model in {out / 'dynamics'}"
             )
-        held = sorted(p.name for p in out.iterdir() if not is_own_file(p.name))
-        if held and not args.force:
-            shown = ", ".join(held[:5]) + (", …" if len(held) > 5 else "")
+        shown = user_files(out)
+        if shown and not args.force:
             raise ValueError(
                 f"{out} is not empty ({shown}); choose another --out, or pass --force to "
                 "replace a model there"

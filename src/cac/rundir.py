@@ -103,6 +103,18 @@ def is_own_file(name: str) -> bool:
     return name in OWN_FILES or (name.startswith(".") and name.endswith(".tmp"))
 
 
+def user_files(root: Path) -> str:
+    """The files of ``root`` that are not the writer's bookkeeping, the first five named.
+
+    Empty when there are none (or ``root`` does not exist); used in the refusals to write into
+    a directory that holds something of the user's.
+    """
+    if not root.is_dir():
+        return ""
+    held = sorted(p.name for p in root.iterdir() if not is_own_file(p.name))
+    return ", ".join(held[:5]) + (", …" if len(held) > 5 else "")
+
+
 class RunLock:
     """One writer per run directory: an exclusive ``flock`` on ``ROOT/.lock``.
 

@@ -38,7 +38,7 @@ from cac.models.dynamics import LearnedSystem
 from cac.models.policy import PolicyController
 from cac.rl.ppo import collect, split
 from cac.rl.storage import Rollout, RolloutBuffer
-from cac.rundir import RunLock, RunPaths, is_own_file, read_json
+from cac.rundir import RunLock, RunPaths, read_json, user_files
 from cac.runtime import cpu_description, num_threads
 from cac.sim.seeds import SeedEnvs
 from cac.sim.tracking import NonFiniteAction, TrackingEnv
@@ -76,9 +76,8 @@ def prepare_run_dir(
     Temporary files a killed writer left behind are removed once the lock is held.
     """
     if run.root.is_dir() and not holds_run_config(run) and not force:
-        foreign = sorted(p.name for p in run.root.iterdir() if not is_own_file(p.name))
-        if foreign:
-            shown = ", ".join(foreign[:5]) + (", …" if len(foreign) > 5 else "")
+        shown = user_files(run.root)
+        if shown:
             raise ValueError(
                 f"{run.root} is not empty and holds no run ({shown}); "
                 "choose another --out, or pass --force to write into it"

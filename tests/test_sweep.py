@@ -22,6 +22,7 @@ from cac.experiments.report import (
 )
 from cac.experiments.sweep import Job, SweepProgress, plan, reuse_finished, run_sweep
 from cac.runs import find_runs
+from tests.procs import alive, children_of
 
 GAE = "ppo.gae_lambda"
 
@@ -533,7 +534,7 @@ def test_workers_die_with_a_killed_sweep(tmp_path):
     children: list[int] = []
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
-        children = _children(parent.pid)
+        children = children_of(parent.pid)
         if len(list(tmp_path.glob("run*/config.json"))) == 2:
             break
         time.sleep(0.5)
@@ -541,19 +542,41 @@ def test_workers_die_with_a_killed_sweep(tmp_path):
     parent.send_signal(signal.SIGKILL)
     parent.wait()
     deadline = time.monotonic() + 15
-    while time.monotonic() < deadline and any(_alive(pid) for pid in children):
+    while time.monotonic() < deadline and any(alive(pid) for pid in children):
         time.sleep(0.2)
-    assert not [pid for pid in children if _alive(pid)]
+    assert not [pid for pid in children if alive(pid)]
 
 
-def _children(pid: int) -> list[int]:
-    path = Path(f"/proc/{pid}/task/{pid}/children")
-    return [int(c) for c in path.read_text().split()] if path.exists() else []
-
-
-def _alive(pid: int) -> bool:
-    status = Path(f"/proc/{pid}/status")
-    try:
-        return "State:\tZ" not in status.read_text()
-    except OSError:
-        return False
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_an_interrupted_sweep_ends_its_workers_at_once(tmp_path):
+    """An error in the sweep's process (here a Ctrl-C while it takes a progress report) ends
+    the workers and reaches the caller, rather than waiting for every queued job to finish."""
+    script = (
+        "import json, os, time\n"
+        "from cac.experiments.sweep import Job, _local\n"
+        "from tests.procs import alive, workers_of\n"
+        f"groups = [[Job('car', 'ppo', s, 'smoke', r'{tmp_path}/run{{}}'.format(s),"
+        " {'total_steps': 10**8})] for s in range(3)]\n"
+        "workers = []\n"
+        "def on_report(out, steps):\n"
+        "    if steps > 0:\n"
+        "        workers.extend(workers_of(os.getpid()))\n"
+        "        raise KeyboardInterrupt\n"
+        "try:\n"
+        "    list(_local(groups, 2, on_report))\n"
+        "except KeyboardInterrupt:\n"
+        "    deadline = time.monotonic() + 15\n"
+        "    while time.monotonic() < deadline and any(map(alive, workers)):\n"
+        "        time.sleep(0.2)\n"
+        "    print(json.dumps({'workers': workers, 'alive': [p for p in workers if alive(p)]}))\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", script],
+        cwd=Path(__file__).parents[1],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert len(result["workers"]) == 2 and result["alive"] == []

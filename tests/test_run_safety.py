@@ -72,6 +72,23 @@ def test_one_writer_per_run_directory(tmp_path):
     second.close()
 
 
+def test_a_killed_writers_pid_is_not_named_for_an_evaluation(tmp_path):
+    """A SIGKILLed writer leaves its pid in the lock file; while an evaluation then holds the
+    shared lock, a new writer is told of the evaluation, not of the dead writer."""
+    from cac.rundir import RunLock
+
+    (tmp_path / ".lock").write_text("999999999\n")  # no such process
+    reader = RunLock(tmp_path, shared=True).acquire()
+    try:
+        with pytest.raises(RuntimeError, match=r"another process \(an evaluation\)"):
+            RunLock(tmp_path).acquire()
+    finally:
+        reader.release()
+    writer = RunLock(tmp_path).acquire()
+    assert (tmp_path / ".lock").read_text() == f"{os.getpid()}\n"
+    writer.release()
+
+
 def test_stray_temporary_files_are_removed_on_resume(tmp_path, capsys):
     out = tmp_path / "run"
     assert _train(out) == 0

@@ -144,11 +144,13 @@ class RunLock:
                 f"{self.path.parent} is being written by another process ({by}); "
                 "one writer per run directory"
             ) from None
-        if not self.shared:  # the holder's pid, for the message above; a reader leaves none
-            handle.seek(0)
-            handle.truncate()
+        # The writer's pid, for the message above. A reader leaves none, and clears any a
+        # killed writer left: no writer holds the lock while a reader does.
+        handle.seek(0)
+        handle.truncate()
+        if not self.shared:
             handle.write(f"{os.getpid()}\n")
-            handle.flush()
+        handle.flush()
         self._file = handle
         return self
 

@@ -418,3 +418,19 @@ def test_wall_time_counts_validations_and_checkpoints(tmp_path, monkeypatch):
     # The last validation ends the run; the ones before it are in its wall time.
     assert summary["wall_seconds"] >= 0.5 * (validations.sum() - 1)
     assert validations.sum() >= 3
+
+
+def test_progress_shows_the_latest_validation_of_every_seed():
+    from types import SimpleNamespace
+
+    from cac.algos.loop import _postfix
+
+    def trainer(rows, best):
+        return SimpleNamespace(
+            state=SimpleNamespace(rows=rows, best_mauc=best, env_steps=1000, wall_seconds=2.0)
+        )
+
+    rows = [{"validation_mauc": 3.0}, {}, {"validation_mauc": 2.0}, {}, {}]
+    post = _postfix([trainer(rows, 2.0), trainer([{"validation_mauc": 1.0}, {}], 1.0)])
+    assert post == {"steps/s": "1e+03", "val MAUC": "1.500", "best": "1.500"}
+    assert "val MAUC" not in _postfix([trainer(rows, 2.0), trainer([{}, {}], float("inf"))])

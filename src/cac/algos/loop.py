@@ -549,9 +549,14 @@ def _postfix(trainers: Sequence[Trainer]) -> dict[str, str]:
     states = [t.state for t in trainers]
     wall = max(s.wall_seconds for s in states)
     post = {"steps/s": f"{sum(s.env_steps for s in states) / max(wall, 1e-9):.3g}"}
-    validated = [[r["validation_mauc"] for r in s.rows if "validation_mauc" in r] for s in states]
-    if all(validated):
-        post["val MAUC"] = f"{np.mean([v[-1] for v in validated]):.3f}"
+    # The latest validation of each seed, found from the end: a scan of every row per update
+    # would grow with the run (10 seeds × 14 000 rows at the paper preset).
+    latest = [
+        next((r["validation_mauc"] for r in reversed(s.rows) if "validation_mauc" in r), None)
+        for s in states
+    ]
+    if all(v is not None for v in latest):
+        post["val MAUC"] = f"{np.mean(latest):.3f}"
         post["best"] = f"{np.mean([s.best_mauc for s in states]):.3f}"
     return post
 

@@ -210,6 +210,25 @@ def test_node_publishes_zero_when_the_controller_fails(failure):
     assert core.log[1]["error"].startswith(expected) and "error" not in core.log[0]
 
 
+def test_node_publishes_zero_far_from_the_reference_and_recovers():
+    """A pose jump of 1.5 m is refused (the test's reference sits at p = (-1.5, 1.0)) instead of
+    being answered by a saturated command; k is held and tracking resumes near the reference."""
+    clock, node = FakeClock(), FakeNode()
+    core = _core(clock)
+    core.max_error = 1.0
+    TrackingNode(node, core, MESSAGES, dt=0.1)
+    tick = node.timers[0][1]
+    node.subscriptions["/odom"](_odometry(-3.0, 1.0, math.pi))
+    tick()
+    assert _command(node) == (0.0, 0.0)
+    node.subscriptions["/odom"](_odometry(-1.5, 1.8, math.pi))  # 0.8 m away: still tracked
+    tick()
+    assert _command(node) == pytest.approx((0.11, 0.2))
+    assert [row["status"] for row in core.log] == ["far from reference", "tracking"]
+    assert core.log[0]["error"] == "position error 1.5 m"
+    assert core.far_from_reference == 1 and core.failed_commands == 0 and core.k == 1
+
+
 def test_declare_parameters_reads_typed_values():
     node = FakeNode()
     node.overrides = {"model": "tb.onnx", "odom_timeout": 0.25, "stamped": True}
@@ -223,6 +242,7 @@ def test_declare_parameters_reads_typed_values():
         ("pose_topic", ""),
         ("cmd_topic", "/cmd_vel"),
         ("odom_timeout", 0.5),
+        ("max_error", 1.0),
         ("log", ""),
     ]
 

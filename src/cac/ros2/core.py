@@ -32,11 +32,12 @@ class TrackingCore:
 
     The reference starts at the first tick with fresh odometry. A tick publishes zero velocity
     when odometry is older than ``odom_timeout`` seconds (or missing), when the latest pose is
-    not finite, when the controller raises or returns a non-finite u, after the reference has
-    ended, and on :meth:`shutdown`; otherwise the controller's u clamped to [u_min, u_max].
-    Like stale odometry, a refused pose or command holds the reference index k, so tracking
-    resumes where it stopped once a finite pose or command comes again. Every tick appends a
-    row to :attr:`log`; its ``status`` says which case it was.
+    not finite or (with ``max_error``) too far from the reference, when the controller raises
+    or returns a non-finite u, after the reference has ended, and on :meth:`shutdown`;
+    otherwise the controller's u clamped to [u_min, u_max]. Like stale odometry, a refused pose
+    or command holds the reference index k, so tracking resumes where it stopped once a usable
+    pose or command comes again. Every tick appends a row to :attr:`log`; its ``status`` says
+    which case it was.
     """
 
     control: ControlFn
@@ -49,12 +50,20 @@ class TrackingCore:
     """L_max of the time input t = k / L_max the policy was trained with (the exported
     metadata's ``max_steps``); None uses the reference's own length, which differs for a
     reference that stopped before the horizon."""
+    max_error: float | None = None
+    """Position error ‖(p_x, p_y) − (p_x*, p_y*)‖ (m) beyond which a pose is refused (an odometry
+    jump, a robot pushed away): the policy never saw such errors in training (its initial
+    errors are within 0.1 m a coordinate), and would answer with a saturated command. None
+    refuses none."""
     x: np.ndarray | None = None
     odom_time: float | None = None
     k: int = 0
     started: bool = False
     nonfinite_inputs: int = 0
     """Ticks that published zero because the latest pose was not finite."""
+    far_from_reference: int = 0
+    """Ticks that published zero because the pose was more than ``max_error`` from the
+    reference."""
     failed_commands: int = 0
     """Ticks that published zero because the controller raised or returned a non-finite u."""
     log: list[dict[str, float | str]] = field(default_factory=list)
@@ -88,6 +97,13 @@ class TrackingCore:
             self._record(zero, "reference finished")
             return zero
         x_ref, u_ref = self.reference.x[self.k], self.reference.u[self.k]
+        if self.max_error is not None:
+            distance = math.hypot(x[0] - x_ref[0], x[1] - x_ref[1])
+            if distance > self.max_error:
+                self.far_from_reference += 1
+                error = f"position error {distance:.3g} m"
+                self._record(zero, "far from reference", x_ref, u_ref, error=error)
+                return zero
         start = time.perf_counter()
         # Any failure, not only a known one: a crashed node leaves the robot on its last command.
         try:

@@ -11,7 +11,9 @@ Python)::
 Parameters: ``model``, ``reference``, ``stamped`` (publish TwistStamped instead of Twist),
 ``odom_topic``, ``pose_topic`` (a geometry_msgs/PoseStamped topic, e.g. motion capture; used
 instead of odometry when set), ``cmd_topic`` (default /cmd_vel), ``odom_timeout`` (s),
-``log`` (CSV of x, x*, u and per-step latency, written on shutdown).
+``max_error`` (m, default 1: zero velocity while the position is farther than this from the
+reference; 0 turns the check off), ``log`` (CSV of x, x*, u and per-step latency, written on
+shutdown).
 """
 
 from __future__ import annotations
@@ -91,6 +93,7 @@ class NodeParameters:
     pose_topic: str = ""
     cmd_topic: str = "/cmd_vel"
     odom_timeout: float = 0.5
+    max_error: float = 1.0
     log: str = ""
 
 
@@ -142,6 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         float(params.odom_timeout),
         clock=lambda: node.get_clock().now().nanoseconds * 1e-9,
         max_steps=int(meta["max_steps"]),
+        max_error=float(params.max_error) if params.max_error > 0 else None,
     )
     messages = SimpleNamespace(
         Twist=geometry.Twist,

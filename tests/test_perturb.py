@@ -164,17 +164,40 @@ def test_real_robot_draws_follow_the_stated_distribution():
 def test_sim2real_command(tmp_path, capsys):
     import json
 
+    import numpy as np
+    import pandas as pd
+
     from cac.cli import main
 
-    tb, car = tmp_path / "tb", tmp_path / "car"
-    for system, run in (("turtlebot", tb), ("car", car)):
-        argv = ["train", "--system", system, "--algo", "ppo", "--preset", "smoke"]
+    tb, tb1, tb_long, car = (tmp_path / name for name in ("tb", "tb1", "tb_long", "car"))
+    for system, run, extra in (
+        ("turtlebot", tb, []),
+        ("turtlebot", tb1, ["--seed", "1"]),
+        ("turtlebot", tb_long, ["--set", "total_steps=4000"]),
+        ("car", car, []),
+    ):
+        argv = ["train", "--system", system, "--algo", "ppo", "--preset", "smoke", *extra]
         assert main([*argv, "--out", str(run), "--json"]) == 0
     capsys.readouterr()
     out = tmp_path / "s2r"
-    assert main(["sim2real", str(tb), "--out", str(out), "--draws", "2", "--json"]) == 0
-    assert "| ppo | 1 |" in json.loads(capsys.readouterr().out)["table"]
+    runs = [str(tb), str(tb1), str(tb_long)]
+    assert main(["sim2real", *runs, "--out", str(out), "--draws", "3", "--json"]) == 0
+    table = json.loads(capsys.readouterr().out)["table"]
     assert (out / "sim2real.png").is_file()
+    # Another budget is its own row; the two seeds of one budget pool, with their intervals
+    # over the seeds' means (n = 2) and over the robots' means (n = 3), not over all 6 values.
+    drawn = pd.read_csv(out / "sim2real.csv").query("robot != 'nominal' and total_steps == 3000")
+
+    def half(means):
+        return 1.96 * np.std(means, ddof=1) / np.sqrt(len(means))
+
+    over_seeds = half(drawn.groupby("run")["mauc"].mean().to_numpy())
+    over_robots = half(drawn.groupby("robot")["mauc"].mean().to_numpy())
+    row = "| ppo | smoke | 3,000 | 2 | "
+    (line,) = [t for t in table.splitlines() if t.startswith(row)]
+    cells = [c.strip() for c in line.split("|")[1:-1]]
+    assert cells[5:] == [f"{drawn['mauc'].mean():.2f}", f"{over_seeds:.2f}", f"{over_robots:.2f}"]
+    assert "| ppo | smoke | 4,000 | 1 | " in table and table.count("| ppo |") == 2
     assert main(["sim2real", str(car), "--out", str(out)]) == 2
     assert "the protocol is for the turtlebot" in capsys.readouterr().err
 

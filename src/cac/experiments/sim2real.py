@@ -2,7 +2,8 @@
 
 Controllers are trained on the nominal identified constants c₁, c₂, c₃. Each "real" robot
 draw scales every constant by an independent factor ~ U(0.9, 1.1), adds Gaussian actuator noise
-of std 0.02·half-width(U), and delays the command by k ~ U{0, 1} control steps (0 or 0.1 s).
+of std 0.02·half-width(U), and delays the feedback δu by k ~ U{0, 1} control steps (0 or 0.1 s;
+the reference's feed-forward u* stays on time, as :mod:`cac.eval.perturb` defines the delay).
 On each draw the paper's real-robot test is run: one hand-made reference (20 s) started from
 five initial offsets around its first state.
 """
@@ -19,7 +20,7 @@ import torch
 
 from cac.eval.banks import EvalBank
 from cac.eval.harness import evaluate
-from cac.eval.metrics import mean_ci95
+from cac.eval.metrics import clustered_mean_ci95
 from cac.eval.perturb import Perturbation, perturb
 from cac.io import atomic_write, write_text
 from cac.runs import load_controller, load_run_config, refuse_duplicates, run_label
@@ -90,6 +91,8 @@ def sim_to_real(
                     "run": str(run),
                     "method": method,
                     "seed": config.seed,
+                    "preset": config.preset,
+                    "total_steps": config.total_steps,
                     "robot": "nominal" if draw < 0 else f"draw {draw}",
                     "mauc": result.mauc_mean,
                     "final_error": float(result.episodes["final_norm_error"].mean()),
@@ -101,21 +104,36 @@ def sim_to_real(
     atomic_write(out / "sim2real.csv", lambda p: frame.to_csv(p, index=False))
     lines = [
         f"TurtleBot3 sim-to-real ({pattern} reference, 5 initial offsets, 20 s): MAUC on the "
-        f"nominal model and mean ± 95% CI over {draws} drawn robots (constants ×U(0.9, 1.1), "
-        f"actuator noise {NOISE}·U, delay 0 or 1 step)",
+        f"nominal model, and its mean over the runs and {draws} drawn robots (constants "
+        f"×U(0.9, 1.1), actuator noise {NOISE}·U, feedback delay 0 or 1 step). Every run meets "
+        "the same robots, so the runs × robots values are not independent; the two 95% "
+        "half-widths (1.96·s/√n) are over the runs' means (n = runs: the training seeds, the "
+        "robots held fixed) and over the robots' means (n = draws: the robots, the seeds held "
+        "fixed). A row pools the runs of one method, preset and budget.",
         "",
-        "| method | runs | nominal | real robots |",
-        "|---|---:|---:|---:|",
+        "| method | preset | budget | runs | nominal | drawn robots | ± over seeds "
+        "| ± over robots |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
-    for method, group in frame.groupby("method", sort=False):
+    keys = ["method", "preset", "total_steps"]
+    for (method, preset, budget), group in frame.groupby(keys, sort=False):
         nominal = group[group["robot"] == "nominal"]["mauc"].mean()
-        mean, half = mean_ci95(group[group["robot"] != "nominal"]["mauc"].to_numpy())
-        ci = f" ± {half:.2f}" if half is not None else ""
-        lines.append(f"| {method} | {group['run'].nunique()} | {nominal:.2f} | {mean:.2f}{ci} |")
+        drawn = group[group["robot"] != "nominal"]
+        mauc = drawn["mauc"].to_numpy(copy=True)  # writable, as torch wants
+        mean, over_seeds = clustered_mean_ci95(mauc, drawn["run"].factorize()[0])
+        _, over_robots = clustered_mean_ci95(mauc, drawn["robot"].factorize()[0])
+        lines.append(
+            f"| {method} | {preset} | {budget:,} | {group['run'].nunique()} | {nominal:.2f} "
+            f"| {mean:.2f} | {_half(over_seeds)} | {_half(over_robots)} |"
+        )
     table = "\n".join(lines)
     write_text(out / "sim2real.md", table + "\n")
     _plot(trajectories, bank, out / "sim2real.png")
     return {"table": table, "files": [str(out / f"sim2real.{e}") for e in ("csv", "md", "png")]}
+
+
+def _half(half: float | None) -> str:
+    return "–" if half is None else f"{half:.2f}"
 
 
 def _plot(trajectories: dict[str, Any], bank: EvalBank, path: Path) -> None:

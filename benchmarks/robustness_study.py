@@ -23,6 +23,7 @@ STUDIES = {
     ("car", "disturbance"): "0,0.5,1,2",
     ("turtlebot", "disturbance"): "0,0.05,0.1,0.2",
     ("turtlebot", "delay"): "0,1,2,3",
+    ("turtlebot", "command_delay"): "0,1,2,3",
     ("turtlebot", "param:c1"): "0.8,0.9,1,1.1,1.2",
     ("pvtol", "disturbance"): "0,0.5,1,2",
     ("pvtol", "param:mass"): "0.8,0.9,1,1.1,1.2",

@@ -74,6 +74,30 @@ def test_delay_shifts_the_applied_control_by_k_steps():
     torch.testing.assert_close(late.u[:, 3:10] - u_ref[:, 3:10], base.u[:, :7] - u_ref[:, :7])
 
 
+def test_command_delay_shifts_the_whole_command_by_k_steps():
+    """The command sent k steps ago reaches the plant, feed-forward included; nothing (u = 0,
+    within U) before the first one arrives."""
+    car = make_system("car")
+    bank = _bank(car)
+
+    class Ramp:
+        def __init__(self):
+            self.k = 0
+
+        def __call__(self, obs):
+            self.k += 1
+            return torch.full((obs.x.shape[0], 2), 0.01 * self.k)
+
+    base = rollout(car, Ramp(), bank)
+    plant, delayed = perturb(car, Ramp(), parse_perturbation("command_delay=3"))
+    late = rollout(plant, delayed, bank)
+    zero = torch.clamp(torch.zeros_like(late.u[:, :3]), car.u_min, car.u_max)
+    torch.testing.assert_close(late.u[:, :3], zero)
+    torch.testing.assert_close(late.u[:, 3:10], base.u[:, :7])
+    with pytest.raises(ValueError, match="two models of one latency"):
+        parse_perturbation("delay=1,command_delay=1")
+
+
 def test_perturbation_errors_are_clear():
     car, pvtol = make_system("car"), make_system("pvtol")
     with pytest.raises(ValueError, match="pvtol has no constant c1; its constants are"):
@@ -106,6 +130,7 @@ def test_perturbation_errors_are_clear():
         ("kind=sinusoid,delay=1", "delay=1"),  # the kind of no disturbance changes nothing
         ("delay=2, noise=0.05", "noise=0.05,delay=2"),
         ("noise=0.05,delay=2.0", "noise=0.05,delay=2"),
+        ("command_delay=1.0,noise=0.05", "noise=0.05,command_delay=1"),
         (
             "mass=1.2,seed=3,disturbance=0.1,kind=sinusoid,inertia=0.9",
             "disturbance=0.1,kind=sinusoid,inertia=0.9,mass=1.2,seed=3",
@@ -117,7 +142,8 @@ def test_perturbation_spec_is_canonical_and_parses_back(text, spec):
         """What changes the plant: the kind only with a disturbance, the seed with randomness."""
         random = q.disturbance > 0 or q.noise > 0
         kind = q.kind if q.disturbance > 0 else None
-        return q.disturbance, kind, q.params, q.noise, q.delay, q.seed if random else None
+        seed = q.seed if random else None
+        return q.disturbance, kind, q.params, q.noise, q.delay, q.command_delay, seed
 
     p = parse_perturbation(text)
     assert p.spec() == spec
@@ -155,7 +181,8 @@ def test_real_robot_draws_follow_the_stated_distribution():
     draws = [real_robot(i) for i in range(50)]
     factors = [f for d in draws for f in d.params.values()]
     assert min(factors) >= 0.9 and max(factors) <= 1.1 and max(factors) - min(factors) > 0.1
-    assert {d.delay for d in draws} == {0, 1} and {d.noise for d in draws} == {0.02}
+    assert {d.command_delay for d in draws} == {0, 1} and {d.noise for d in draws} == {0.02}
+    assert {d.delay for d in draws} == {0}
     assert real_robot(3) == real_robot(3)
     bank = protocol_bank()
     assert bank.episodes == 5 and bank.references.size == 1

@@ -766,7 +766,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--vary",
         required=True,
-        help="disturbance, noise, delay, or a constant as param:NAME (levels are factors)",
+        help="disturbance, noise, delay (of the feedback δu), command_delay (of the whole u), "
+        "or a constant as param:NAME (levels are factors)",
     )
     p.add_argument("--levels", required=True, help="comma-separated levels, e.g. 0,0.1,0.2")
     p.add_argument("--base", help="perturbation held fixed at every level, e.g. kind=sinusoid")

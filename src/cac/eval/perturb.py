@@ -7,7 +7,10 @@ A :class:`Perturbation` changes the *plant* the controller is evaluated on, neve
   (``kind=uniform``) or dᵢ(t) = b·sin(2π·0.5 Hz·t + φᵢ) with random phases (``kind=sinusoid``);
 - ``params`` {name: factor}: a physical constant of the system scaled by factor;
 - ``noise`` σ: Gaussian noise of std σ·half-width(U) added to the applied control;
-- ``delay`` k: the controller's δu reaches the plant k steps late (δu = 0 before).
+- ``delay`` k: the controller's δu reaches the plant k steps late (δu = 0 before), the
+  reference's feed-forward u* on time: latency in sensing and computation, with u* scheduled;
+- ``command_delay`` k: the whole command u = u* + δu reaches the plant k steps late (u = 0
+  before, the robot at rest): latency in the actuation, which delays the feed-forward too.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ class Perturbation:
     params: dict[str, float] = field(default_factory=dict)
     noise: float = 0.0
     delay: int = 0
+    command_delay: int = 0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -48,8 +52,14 @@ class Perturbation:
                 f"unknown disturbance kind {self.kind!r}; choose one of: "
                 + ", ".join(DISTURBANCE_KINDS)
             )
-        if self.delay < 0:
-            raise ValueError(f"perturbation delay must be >= 0, got {self.delay}")
+        for name in ("delay", "command_delay"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"perturbation {name} must be >= 0, got {getattr(self, name)}")
+        if self.delay > 0 and self.command_delay > 0:
+            raise ValueError(
+                "perturbation delay (of the feedback) and command_delay (of the whole command) "
+                "are two models of one latency; give one"
+            )
         for name, factor in self.params.items():
             if not 0 < factor < math.inf:
                 raise ValueError(
@@ -58,7 +68,13 @@ class Perturbation:
 
     @property
     def is_nominal(self) -> bool:
-        return self.disturbance == 0 and not self.params and self.noise == 0 and self.delay == 0
+        return (
+            self.disturbance == 0
+            and not self.params
+            and self.noise == 0
+            and self.delay == 0
+            and self.command_delay == 0
+        )
 
     def spec(self) -> str:
         """The canonical ``--perturb`` text: :func:`parse_perturbation` of it perturbs as ``self``.
@@ -77,6 +93,8 @@ class Perturbation:
             items.append(f"noise={self.noise!r}")
         if self.delay > 0:
             items.append(f"delay={self.delay}")
+        if self.command_delay > 0:
+            items.append(f"command_delay={self.command_delay}")
         if self.seed != 0 and (self.disturbance > 0 or self.noise > 0):
             items.append(f"seed={self.seed}")
         return ",".join(items)
@@ -85,7 +103,8 @@ class Perturbation:
 def parse_perturbation(text: str) -> Perturbation:
     """``"disturbance=0.1,kind=sinusoid,mass=1.2,noise=0.05,delay=2,seed=0"``.
 
-    Keys other than disturbance, kind, noise, delay and seed name a physical constant to scale.
+    Keys other than disturbance, kind, noise, delay, command_delay and seed name a physical
+    constant to scale.
     """
     values: dict[str, object] = {}
     params: dict[str, float] = {}
@@ -93,7 +112,7 @@ def parse_perturbation(text: str) -> Perturbation:
         key, sep, raw = item.partition("=")
         if not sep:
             raise ValueError(f"perturbation entries are key=value, got {item!r}")
-        if key in ("delay", "seed"):
+        if key in ("delay", "command_delay", "seed"):
             try:
                 whole = float(raw)
             except ValueError:
@@ -159,7 +178,8 @@ class DisturbedSystem(ControlAffineSystem):
 
 
 class PerturbedController:
-    """``controller`` seen through a k-step delay and Gaussian actuator noise."""
+    """``controller`` seen through a k-step delay (of δu, or with ``whole`` of u* + δu) and
+    Gaussian actuator noise."""
 
     def __init__(
         self,
@@ -168,16 +188,23 @@ class PerturbedController:
         delay: int,
         noise: float,
         seed: int,
+        whole: bool = False,
     ) -> None:
-        self.controller, self.delay, self.noise = controller, delay, noise
+        self.controller, self.delay, self.noise, self.whole = controller, delay, noise, whole
         self.scale = (system.u_max - system.u_min) / 2
         self.generator = torch.Generator().manual_seed(seed + 1)
         self.queue: deque[Tensor] = deque(maxlen=delay + 1)
 
     def __call__(self, obs: Observation) -> Tensor:
         du = self.controller(obs)
-        self.queue.append(du)
-        applied = self.queue[0] if len(self.queue) > self.delay else torch.zeros_like(du)
+        if self.whole:
+            # The simulator applies u* + δu: the δu that makes it the command sent k steps ago.
+            self.queue.append(obs.u_ref + du)
+            sent = self.queue[0] if len(self.queue) > self.delay else torch.zeros_like(du)
+            applied = sent - obs.u_ref
+        else:
+            self.queue.append(du)
+            applied = self.queue[0] if len(self.queue) > self.delay else torch.zeros_like(du)
         if self.noise > 0:
             z = torch.randn(du.shape, generator=self.generator, dtype=du.dtype)
             applied = applied + self.noise * self.scale.to(du) * z
@@ -203,6 +230,8 @@ def perturb(
         )
     if p.disturbance > 0:
         plant = DisturbedSystem(plant, p.disturbance, p.kind, p.seed)
-    if p.delay > 0 or p.noise > 0:
-        controller = PerturbedController(controller, system, p.delay, p.noise, p.seed)
+    if p.delay > 0 or p.command_delay > 0 or p.noise > 0:
+        whole = p.command_delay > 0
+        delay = p.command_delay if whole else p.delay
+        controller = PerturbedController(controller, system, delay, p.noise, p.seed, whole)
     return plant, controller

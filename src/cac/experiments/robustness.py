@@ -26,14 +26,16 @@ def _spec(vary: str, level: float, base: str) -> str:
         raise ValueError(f"--levels must be finite, got {level}")
     if vary in ("disturbance", "noise"):
         entry = f"{vary}={level}"
-    elif vary == "delay":
+    elif vary in ("delay", "command_delay"):
         if level != int(level) or level < 0:
-            raise ValueError(f"delay levels are whole steps, got {level}")
-        entry = f"delay={int(level)}"
+            raise ValueError(f"{vary} levels are whole steps, got {level}")
+        entry = f"{vary}={int(level)}"
     elif vary.startswith("param:") and vary[6:]:
         entry = f"{vary[6:]}={level}"
     else:
-        raise ValueError(f"--vary takes disturbance, noise, delay or param:NAME, got {vary!r}")
+        raise ValueError(
+            f"--vary takes disturbance, noise, delay, command_delay or param:NAME, got {vary!r}"
+        )
     return f"{base},{entry}" if base else entry
 
 

@@ -2,8 +2,9 @@
 
 Controllers are trained on the nominal identified constants c₁, c₂, c₃. Each "real" robot
 draw scales every constant by an independent factor ~ U(0.9, 1.1), adds Gaussian actuator noise
-of std 0.02·half-width(U), and delays the feedback δu by k ~ U{0, 1} control steps (0 or 0.1 s;
-the reference's feed-forward u* stays on time, as :mod:`cac.eval.perturb` defines the delay).
+of std 0.02·half-width(U), and delays the whole command u = u* + δu by k ~ U{0, 1} control
+steps (0 or 0.1 s: ``command_delay`` of :mod:`cac.eval.perturb`, an actuation latency, which on
+the TurtleBot delays mostly the feed-forward u*).
 On each draw the paper's real-robot test is run: one hand-made reference (20 s) started from
 five initial offsets around its first state.
 """
@@ -49,7 +50,7 @@ def real_robot(draw: int, seed: int = 0) -> Perturbation:
     return Perturbation(
         params={f"c{i + 1}": float(f) for i, f in enumerate(factors)},
         noise=NOISE,
-        delay=int(rng.choice(DELAYS)),
+        command_delay=int(rng.choice(DELAYS)),
         seed=draw,
     )
 
@@ -105,7 +106,8 @@ def sim_to_real(
     lines = [
         f"TurtleBot3 sim-to-real ({pattern} reference, 5 initial offsets, 20 s): MAUC on the "
         f"nominal model, and its mean over the runs and {draws} drawn robots (constants "
-        f"×U(0.9, 1.1), actuator noise {NOISE}·U, feedback delay 0 or 1 step). Every run meets "
+        f"×U(0.9, 1.1), actuator noise {NOISE}·U, the command delayed 0 or 1 step). Every run "
+        "meets "
         "the same robots, so the runs × robots values are not independent; the two 95% "
         "half-widths (1.96·s/√n) are over the runs' means (n = runs: the training seeds, the "
         "robots held fixed) and over the robots' means (n = draws: the robots, the seeds held "

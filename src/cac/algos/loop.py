@@ -555,8 +555,9 @@ def _postfix(trainers: Sequence[Trainer]) -> dict[str, str]:
         next((r["validation_mauc"] for r in reversed(s.rows) if "validation_mauc" in r), None)
         for s in states
     ]
-    if all(v is not None for v in latest):
-        post["val MAUC"] = f"{np.mean(latest):.3f}"
+    found = [v for v in latest if v is not None]
+    if len(found) == len(states):
+        post["val MAUC"] = f"{np.mean(found):.3f}"
         post["best"] = f"{np.mean([s.best_mauc for s in states]):.3f}"
     return post
 

@@ -163,6 +163,18 @@ def test_cac_run_feeds_certify(tmp_path, capsys):
     assert main([*argv, "--policy", str(run / "policy.pt"), "--samples", "32", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["controller"] == "policy mean"
+    assert report["lam"] == 0.5  # the run's own λ, as for the Car by default
+
+
+def test_certify_takes_the_runs_own_rate(tmp_path, capsys):
+    """A metric trained at λ = 0.2 is certified at 0.2 unless --lam says otherwise."""
+    _train(tmp_path, "run", **{"cac.ccm.lam": 0.2}).train()
+    run = tmp_path / "run"
+    argv = ["certify", "--dynamics", str(run / "dynamics"), "--metric", str(run / "metric.pt")]
+    assert main([*argv, "--samples", "16", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["lam"] == 0.2
+    assert main([*argv, "--samples", "16", "--lam", "0.3", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["lam"] == 0.3
 
 
 def test_lqr_run_directory_works_with_eval(tmp_path, capsys):

@@ -180,9 +180,8 @@ def cmd_certify(args: argparse.Namespace) -> int:
             f"the dynamics are for {learned.name}, the metric for {cmg.config.system}"
             + (f", the policy for {policy.config.system}" if policy else "")
         )
-    report = certify(
-        learned, make_system(learned.name), cmg, policy, args.lam, args.samples, args.seed
-    )
+    lam = args.lam if args.lam is not None else _run_lam(Path(args.metric).parent)
+    report = certify(learned, make_system(learned.name), cmg, policy, lam, args.samples, args.seed)
     report.update(dynamics=str(args.dynamics), metric=str(args.metric), policy=args.policy)
     if args.out:
         write_json(Path(args.out), report)
@@ -191,6 +190,17 @@ def cmd_certify(args: argparse.Namespace) -> int:
     else:
         print(format_report(report))
     return 0
+
+
+def _run_lam(run_dir: Path) -> float:
+    """The contraction rate a run trained its metric at, or 0.5 outside a run directory."""
+    from cac.algos.loop import holds_run_config
+    from cac.rundir import RunPaths
+    from cac.runs import load_run_config
+
+    if not holds_run_config(RunPaths.of(run_dir)):
+        return 0.5
+    return load_run_config(run_dir).cac.ccm.lam
 
 
 def _parse_overrides(pairs: Sequence[str]) -> dict[str, object]:
@@ -658,7 +668,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dynamics", required=True, help="directory written by fit-dynamics")
     p.add_argument("--metric", required=True, help="metric checkpoint (metric.pt)")
     p.add_argument("--policy", help="policy checkpoint; without it δu = 0")
-    p.add_argument("--lam", type=_positive_float, default=0.5, help="contraction rate λ > 0")
+    p.add_argument(
+        "--lam",
+        type=_positive_float,
+        help="contraction rate λ > 0 (default: the λ of the run whose metric.pt it is, from "
+        "its config.json beside it, else 0.5)",
+    )
     p.add_argument("--samples", type=_positive_int, default=2048, help="states per set")
     p.add_argument("--seed", type=_seed, default=0, help="random seed of the sampled states")
     p.add_argument("--out", help="also write the report as JSON to this file")

@@ -116,8 +116,9 @@ def ccm_loss(
     def pd(A: Tensor) -> Tensor:
         return l_pd(A, config.pd_form, config.pd_directions, generator)
 
-    # The terms are drawn and summed in Eq. (9)'s order, so the random directions and the
-    # floating-point sums of a run do not depend on which terms are switched off.
+    # The terms are drawn and summed in Eq. (9)'s order. A driftless system skips pd_W1's
+    # draw, so with the random-direction forms (pd_form "random", "c3m") the later terms'
+    # directions differ from those of the same generator on a system with drift.
     parts = {"pd_M": pd(-res.C_M - config.margin * eye_n)}
     if not driftless:
         norms = torch.linalg.matrix_norm(res.C_W2)

@@ -114,6 +114,12 @@ def test_ppo_config_names_the_bad_field():
         PPOConfig(num_envs=0)
     with pytest.raises(ValueError, match=r"ppo\.gamma"):
         PPOConfig(gamma=1.5)
+    # 64 × 256 = 16 384 transitions: minibatches of 1 000 would leave 384 out of every epoch.
+    with pytest.raises(ValueError, match=r"ppo\.minibatch_size=1000 .* the last 384"):
+        PPOConfig(num_envs=64, rollout_steps=256, minibatch_size=1000)
+    with pytest.raises(ValueError, match="at least 2 transitions"):
+        PPOConfig(num_envs=1, rollout_steps=8, minibatch_size=1)
+    assert PPOConfig(num_envs=4, rollout_steps=8, minibatch_size=4096).minibatch_size == 4096
 
 
 def test_encoder_scales_by_the_boxes_and_wraps_angles():

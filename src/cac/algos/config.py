@@ -81,8 +81,10 @@ class CACConfig:
     reward_form: str = "squared"
     """``squared``: r = 1/(1 + δxᵀMδx) (Eq. 10); ``distance``: r = 1/(1 + √(δxᵀMδx))."""
     metric_sample: str = "mean"
-    """The metric of the reward: ``mean`` (the CMG's mean, so the CMG entropy never reaches the
-    policy) or ``phase`` (one metric field M ~ M_χ drawn after every CMG phase, Eq. 10)."""
+    """The metric of the reward: ``mean`` (the CMG's mean; the CMG entropy then reaches the
+    policy only through that mean: the CMG loss is taken on sampled W = μ + σ∘ξ, so the wider σ
+    the entropy term asks for changes μ's gradient) or ``phase`` (one metric field M ~ M_χ drawn
+    after every CMG phase, Eq. 10, which the entropy also reaches directly)."""
 
     checkpoint_certificate: float = 0.0
     """Certificate-aware checkpoint choice (issue 12): a validated checkpoint counts as

@@ -9,6 +9,7 @@ draw comes from a saved generator, reaches the same result.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -309,7 +310,8 @@ class Trainer:
             row["validation_mauc"] = mauc
             row.update(figures)
             certified = self.algorithm.certified(figures)
-            if (certified, -mauc) > (s.best_certified, -s.best_mauc):
+            # A NaN score compares false both ways: once kept it could never be replaced.
+            if math.isfinite(mauc) and (certified, -mauc) > (s.best_certified, -s.best_mauc):
                 s.best_mauc, s.best_iteration = mauc, s.iteration
                 s.best_certified = certified
                 extra = {"iteration": s.iteration, "validation_mauc": mauc, **figures}

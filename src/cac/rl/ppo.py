@@ -75,6 +75,21 @@ class PPOConfig:
             raise ValueError(f"ppo.entropy_coef must be non-negative, got {self.entropy_coef}")
         check_widths("ppo.actor_hidden", self.actor_hidden)
         check_widths("ppo.critic_hidden", self.critic_hidden)
+        # Every transition takes part in every epoch, and a minibatch's advantages have a spread.
+        size = self.num_envs * self.rollout_steps
+        batch = min(self.minibatch_size, size)
+        if batch < 2:
+            raise ValueError(
+                f"a minibatch needs at least 2 transitions to normalise its advantages; got "
+                f"ppo.minibatch_size={self.minibatch_size} of ppo.num_envs × ppo.rollout_steps "
+                f"= {size}"
+            )
+        if size % batch:
+            raise ValueError(
+                f"ppo.minibatch_size={self.minibatch_size} does not divide the "
+                f"{size} transitions of a rollout (ppo.num_envs × ppo.rollout_steps); the last "
+                f"{size % batch} would take no step in any epoch"
+            )
 
 
 def _gaussian_log_prob(actions: Tensor, mean: Tensor, log_std: Tensor) -> Tensor:

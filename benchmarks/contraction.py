@@ -6,12 +6,15 @@ the test bank.
         --seeds 10 --workers 2 [--report-only]
 
 One resumable sweep (``benchmarks/runs/contraction/``; rerun the same command to continue). For
-every finished run: test MAUC (``summary.json``); for the methods with a metric (CAC and its
-no-entropy ablation), the certificate of ``cac certify`` on 1 024 states the policy visited on
-the test bank, under the learned and the true model (cached under ``OUT/certificates/``); CMG
-steps and wall time. Per (system, method): the mean test MAUC with its 95% CI over seeds, the
-interquartile mean, the median over seeds of the fraction of visited states where C_M ≺ 0 and
-where the closed loop contracts at rate λ. Writes ``benchmarks/results/contraction.{md,json}``;
+every finished run: test MAUC (``summary.json``); for the methods with a metric (CAC, its
+no-entropy ablation and the identity-penalty ablation, whose CMG trains as CAC's: M = I is only
+in its actor's penalty), the certificate of ``cac certify`` in the run's learned metric, at the
+run's λ, on 1 024 states the policy visited on the test bank, under the learned and the true
+model (cached under ``OUT/certificates/`` with a fingerprint of the run's files, and certified
+again when they changed); CMG steps and wall time. Per (system, method): the mean test MAUC
+with its 95% CI over seeds, the interquartile mean, the median over seeds of the fraction of
+visited states where C_M ≺ 0 and where the closed loop contracts at rate λ. Writes
+``benchmarks/results/contraction.{md,json}``;
 ``cac report benchmarks/runs/contraction --out benchmarks/results/report`` writes Table 1 from
 the same runs.
 """
@@ -19,6 +22,7 @@ the same runs.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 from pathlib import Path
@@ -63,18 +67,30 @@ def certificate(job: Job, root: Path) -> dict[str, Any] | None:
     run = RunPaths.of(job.out)
     if not (run.metric.is_file() and run.policy.is_file() and run.dynamics.is_dir()):
         return None
+    config = job.config()
+    fingerprint = {
+        "lam": config.cac.ccm.lam,
+        "states": STATES,
+        **{
+            name: hashlib.sha256(path.read_bytes()).hexdigest()
+            for name, path in (
+                ("policy", run.policy),
+                ("metric", run.metric),
+                ("dynamics", run.dynamics / "model.pt"),
+            )
+        },
+    }
     cache = root / "certificates" / job.system / job.method / f"seed{job.seed}.json"
     if cache.is_file():
         cached = json.loads(cache.read_text())
-        if "C_M_attainable_fraction" in cached["trajectory"]["true"]:
-            return cached  # else written before that figure existed: certify again
+        if cached.get("run_fingerprint") == fingerprint:
+            return cached  # else of another run (retrained, moved in) or an older format
     from cac.algos.fit_dynamics import load_dynamics
     from cac.certificates.metric import load_metric
     from cac.experiments.certify import certify
     from cac.models.policy import load_policy
     from cac.systems import make_system
 
-    config = job.config()
     learned = load_dynamics(run.dynamics)
     report = certify(
         learned,
@@ -85,6 +101,7 @@ def certificate(job: Job, root: Path) -> dict[str, Any] | None:
         STATES,
         seed=job.seed,
     )
+    report["run_fingerprint"] = fingerprint
     write_json(cache, report)
     return report
 
@@ -131,9 +148,12 @@ def table(rows: list[dict[str, Any]]) -> list[str]:
         return "–" if value is None else f"{value:.0%}"
 
     lines = [
-        "Test-bank MAUC (100 references × 10 initial errors; mean ± 95% CI over seeds, "
-        "interquartile mean), `quick` preset. C_M ≺ 0 and closed-loop contraction: median over "
-        f"seeds of the fraction of {STATES} visited test-bank states. Some K gives C_M ≺ 0: the "
+        "Test-bank MAUC (100 references × 10 initial errors; mean ± 1.96·s/√n over the n "
+        "seeds, the project's 95% CI, which with 3 seeds covers about 81% (the t interval is "
+        "2.2× wider); interquartile mean), `quick` preset. C_M ≺ 0 and closed-loop contraction, "
+        "in the run's learned metric at its λ (the identity-penalty ablation's too: M = I is "
+        f"only in its actor's penalty): median over seeds of the fraction of {STATES} visited "
+        "test-bank states. Some K gives C_M ≺ 0: the "
         "states where a gain exists that would certify with the run's metric and control "
         "(Finsler's lemma; `cac certify`'s `C_M_attainable_fraction`).",
         "",

@@ -163,6 +163,9 @@ class CACAlgorithm(PPOAlgorithm):
             else:
                 loop = ClosedLoop(*(term[idx] for term in frozen))
             error = self.system.state_error(x, x_ref)
+            # α(r) of the entropy term: r at (x, x*) under the CMG as it stands at this step,
+            # not the reward the rollout was labelled with (the previous phase's metric, at the
+            # next state); it only weighs the entropy.
             M_reward = self.reward_metric(x)
             loss = ccm_loss(
                 self.cmg.sampler(x, generator),

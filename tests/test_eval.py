@@ -197,6 +197,8 @@ def test_eval_command_writes_its_own_folder_beside_the_training_one(tmp_path, ca
         perturbed = json.loads(capsys.readouterr().out)
         assert perturbed["out"] == str(run / "eval-test-perturbed-noise=0.05,delay=2")
     assert perturbed["mauc_mean"] != summary["mauc_mean"]
+    assert main(["eval", str(run), "--perturb", "delay=2,noise=0.05"]) == 0
+    assert "on the test bank, perturbed noise=0.05,delay=2: MAUC" in capsys.readouterr().out
     assert digest(out) == nominal  # a perturbed evaluation has its own folder
     runs, unfinished = find_runs(tmp_path)
     assert [r.path for r in runs] == [run] and unfinished == []

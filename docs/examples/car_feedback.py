@@ -31,7 +31,7 @@ class CarFeedback:
 
     def __call__(self, obs: Observation) -> Tensor:
         """δu: (N, 2) for a batch of observations (x, x*, u*, t)."""
-        e = self.system.state_error(obs.x, obs.x_ref)  # δx: (N, 4), heading wrapped
+        e = self.system.state_error(obs.x, obs.x_ref)  # δx = x − x*: (N, 4)
         theta_ref = obs.x_ref[:, Car.THETA]
         c, s = torch.cos(theta_ref), torch.sin(theta_ref)
         e_long = c * e[:, Car.PX] + s * e[:, Car.PY]

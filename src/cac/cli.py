@@ -331,12 +331,14 @@ def _log(quiet: bool):
     return log
 
 
-def _summary_line(summary: dict[str, object]) -> str:
+def _summary_line(summary: dict[str, object], perturbed: str = "") -> str:
+    """One line of a summary; ``perturbed``: the perturbation's canonical spelling, if any."""
     ci = summary["mauc_ci95"]
     ci_text = f" ± {ci:.3f}" if ci is not None else ""
+    plant = f", perturbed {perturbed}" if perturbed else ""
     return (
         f"{summary['system']} / {summary['algo']} (seed {summary['seed']}) on the "
-        f"{summary['bank']} bank: MAUC {summary['mauc_mean']:.3f}{ci_text} (95% CI over "
+        f"{summary['bank']} bank{plant}: MAUC {summary['mauc_mean']:.3f}{ci_text} (95% CI over "
         f"{summary['episodes']} episodes), {summary['inference_ms']:.3f} ms per step"
     )
 
@@ -350,7 +352,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.json:
         _print_json(summary)
     else:
-        print(_summary_line(summary))
+        print(_summary_line(summary, perturbation.spec() if perturbation else ""))
         _print_written(Path(summary["out"]))
     return 0
 

@@ -284,7 +284,7 @@ def find_runs(root: str | Path) -> tuple[list[RunRecord], list[Path]]:
     <cac.experiments.sweep.check_existing>`) are not the sweep's and are skipped."""
     runs, unfinished = [], []
     root = Path(root)
-    for config_path in sorted(root.rglob("config.json")):
+    for config_path in sorted(root.rglob(RunPaths.of(root).config.name)):
         path = config_path.parent
         inside = path.relative_to(root).parts
         if path.name == "dynamics" or any(

@@ -25,7 +25,8 @@ class OnnxController:
             import onnxruntime as ort
         except ImportError:
             raise RuntimeError(
-                'cac.deploy needs onnxruntime: pip install "contraction-actor-critic[deploy]"'
+                'cac.deploy needs onnxruntime: pip install "contraction-actor-critic[deploy]" '
+                '(in a clone: pip install -e ".[deploy]")'
             ) from None
         self.path = path = Path(path)
         meta_path = metadata_path(path)

@@ -54,7 +54,8 @@ def require_exporter() -> None:
         except ImportError:
             raise RuntimeError(
                 f"cac export needs {name}, which the deploy extra installs: "
-                'pip install "contraction-actor-critic[deploy]"'
+                'pip install "contraction-actor-critic[deploy]" '
+                '(in a clone: pip install -e ".[deploy]")'
             ) from None
 
 

@@ -238,9 +238,9 @@ def auto_together(jobs: Sequence[Job], workers: int, limit: int = 10) -> int:
 BATCHING_MINIBATCH = 1024
 """Seeds are trained together by default only where a PPO minibatch is at most this large:
 there one seed's update is overhead-bound and S seeds in one batched pass share the overhead
-(paper preset, minibatches of 256: ~3× the env-steps/s of one seed for 10 seeds); at the quick
-preset's 4096 one seed is compute-bound and batching is ~20% slower
-(``benchmarks/results/train_speed.md``)."""
+(paper preset, minibatches of 256: ~3× the env-steps/s of one seed for 10 seeds); at 4096 (the
+first round's quick preset) one seed is compute-bound and batching is ~20% slower, at the quick
+preset's 1024 now it gives 1.2–1.3× (``benchmarks/results/train_speed.md``)."""
 
 
 def _batching_pays(job: Job, explicit: bool = False) -> bool:
@@ -292,7 +292,7 @@ def run_jobs(
     records: list[dict[str, Any]] = [asdict(job) for job in jobs]
     todo = []
     for i, job in enumerate(jobs):
-        summary_path = Path(job.out) / "summary.json"
+        summary_path = RunPaths.of(job.out).summary
         if summary_path.is_file():
             records[i].update(status="skipped", summary=json.loads(summary_path.read_text()))
         else:
@@ -302,7 +302,7 @@ def run_jobs(
         from cac.algos.loop import train_seeds
 
         configs = [jobs[i].config() for i in todo]
-        resumed = [(Path(jobs[i].out) / "config.json").is_file() for i in todo]
+        resumed = [RunPaths.of(jobs[i].out).config.is_file() for i in todo]
         for i in todo:
             hook = hooks[i]
             if hook is not None:
@@ -618,7 +618,8 @@ def _ray(groups: list[list[Job]], workers: int, address: str | None) -> Iterable
         import ray
     except ImportError:
         raise RuntimeError(
-            'the ray backend needs Ray: pip install "contraction-actor-critic[ray]"'
+            'the ray backend needs Ray: pip install "contraction-actor-critic[ray]" '
+            '(in a clone: pip install -e ".[ray]")'
         ) from None
     started = not ray.is_initialized()
     if started:

@@ -1,6 +1,7 @@
 """Stable-Baselines3 over the batched simulator: N tracking environments as one SB3 ``VecEnv``.
 
-Needs the ``sb3`` extra (``pip install "contraction-actor-critic[sb3]"``).
+Needs the ``sb3`` extra (``pip install "contraction-actor-critic[sb3]"``; in a clone
+``pip install -e ".[sb3]"``).
 
     from stable_baselines3 import PPO
     from cac.eval.banks import make_bank
@@ -40,7 +41,8 @@ try:
     from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvStepReturn
 except ImportError:
     raise ImportError(
-        'cac.integrations.sb3 needs Stable-Baselines3: pip install "contraction-actor-critic[sb3]"'
+        'cac.integrations.sb3 needs Stable-Baselines3: pip install "contraction-actor-critic[sb3]" '
+        '(in a clone: pip install -e ".[sb3]")'
     ) from None
 
 FIELDS = ("x", "x_ref", "u_ref", "t")

@@ -92,3 +92,92 @@ def test_unknown_and_invalid_algorithms_are_refused():
         registry.register_algorithm("bad", dict)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="already registered"):
         registry.register_algorithm("cac", OpenLoopAlgorithm)
+
+
+MY_ALGO = """
+import torch
+from torch import nn
+
+from cac.algos.base import RolloutAlgorithm
+from cac.eval.controllers import OpenLoop
+from cac.systems import make_system
+
+
+class ZeroPolicy(nn.Module):
+    def __init__(self, m):
+        super().__init__()
+        self.register_buffer("sigma", torch.full((m,), 1e-8))
+
+    def mean(self, x, x_ref, u_ref, t):
+        return torch.zeros(x.shape[0], self.sigma.shape[0])
+
+    def std(self):
+        return self.sigma
+
+
+class OpenLoop_(RolloutAlgorithm):
+    def __init__(self, config, system, generators):
+        super().__init__(config, system, generators)
+        self.policy = ZeroPolicy(system.m)
+
+    def update(self, rollout):
+        return {}
+
+    def state_dict(self):
+        return {}
+
+    def load_state_dict(self, payload):
+        pass
+
+    def save_best(self, run, extra):
+        pass
+
+    @classmethod
+    def load_controller(cls, run, config):
+        return OpenLoop(make_system(config.system).m)
+"""
+
+
+@pytest.mark.slow
+def test_an_algorithm_named_module_class_trains_evaluates_and_sweeps(tmp_path, monkeypatch):
+    """From the shell, a user's algorithm is ``--algo module:Class``: a fresh interpreter imports
+    it from the current directory to train, to evaluate the run, and in a sweep's workers."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import cac
+
+    (tmp_path / "myalgo.py").write_text(MY_ALGO)
+    src = str(Path(cac.__file__).parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join((src, os.environ.get("PYTHONPATH", "")))}
+
+    def cac_json(*argv):
+        done = subprocess.run(
+            [sys.executable, "-P", "-m", "cac.cli", *argv, "--json"],
+            capture_output=True,
+            text=True,
+            env=env,
+            cwd=tmp_path,
+        )
+        assert done.returncode == 0, done.stderr
+        return json.loads(done.stdout)
+
+    name = "myalgo:OpenLoop_"
+    train = ["train", "--system", "car", "--algo", name, "--preset", "smoke"]
+    summary = cac_json(*train, "--out", "r")
+    assert summary["algo"] == name and summary["env_steps"] > 0
+    assert cac_json("eval", "r")["mauc_mean"] == summary["mauc_mean"]
+    sweep = ["sweep", "--systems", "car", "--algos", f"ppo,{name}", "--seeds", "1"]
+    result = cac_json(*sweep, "--preset", "smoke", "--out", "s", "--workers", "2")
+    assert result["done"] == 2
+    run = tmp_path / "s" / "runs" / "car" / name / "seed0"
+    assert json.loads((run / "summary.json").read_text())["mauc_mean"] == summary["mauc_mean"]
+
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ValueError, match="algorithm 'myalgo:nope': module 'myalgo' has no"):
+        registry.algorithm_class("myalgo:nope")
+    with pytest.raises(ValueError, match="'myalgo:ZeroPolicy' is not a subclass"):
+        registry.algorithm_class("myalgo:ZeroPolicy")
+    sys.modules.pop("myalgo", None)

@@ -582,7 +582,11 @@ def _add_config_options(
         p.add_argument("--system", required=True, help=system_help)
     else:
         p.add_argument("--system", default="car", help=system_help)
-    p.add_argument("--algo", choices=algorithm_names(), default="cac", help="algorithm")
+    p.add_argument(
+        "--algo",
+        default="cac",
+        help=f"algorithm: {', '.join(algorithm_names())}, or your own class as module:Class",
+    )
     p.add_argument("--preset", choices=PRESETS, default="quick", help="budget and batch shape")
     p.add_argument(
         "--seed", type=_seed, default=None, help="random seed, a non-negative integer (default: 0)"
@@ -736,7 +740,11 @@ def build_parser() -> argparse.ArgumentParser:
         required=True,
         help=f"comma-separated, e.g. car,pvtol; each one of: {_system_choices()}",
     )
-    p.add_argument("--algos", required=True, help=f"comma-separated methods: {', '.join(METHODS)}")
+    p.add_argument(
+        "--algos",
+        required=True,
+        help=f"comma-separated methods: {', '.join(METHODS)}, or an algorithm as module:Class",
+    )
     p.add_argument("--seeds", type=_positive_int, default=10, help="seeds 0 … N−1")
     p.add_argument("--preset", choices=PRESETS, default="quick", help="preset (see cac train -h)")
     p.add_argument("--out", required=True, help="sweep directory (runs/ and sweep.json)")

@@ -26,6 +26,12 @@ METHODS: dict[str, tuple[str, dict[str, Any]]] = {
 """Method → (algorithm, dotted config overrides)."""
 
 
+def method_parts(method: str) -> tuple[str, dict[str, Any]]:
+    """(algorithm, dotted overrides) of ``method``: a named method, else an algorithm of that
+    name (a user's ``module:Class``), with no overrides."""
+    return METHODS.get(method, (method, {}))
+
+
 def _lookup(data: dict[str, Any], path: str) -> Any:
     node: Any = data
     for key in path.split("."):

@@ -1,12 +1,16 @@
 """The algorithms ``cac train`` knows, by name: the one place that maps names to classes.
 
 A new algorithm is one file with a subclass of :class:`~cac.algos.base.RolloutAlgorithm` or
-:class:`~cac.algos.base.FittedAlgorithm`, and one :func:`register_algorithm` line.
+:class:`~cac.algos.base.FittedAlgorithm`, and one :func:`register_algorithm` line; or, for a
+class outside the package, the name ``"module:Class"``: :func:`algorithm_class` imports
+``module`` (from ``sys.path``, then the current directory) and registers ``Class`` under that
+name. A run config keeps it, so ``cac eval`` and ``cac sweep``'s workers import it again.
 """
 
 from __future__ import annotations
 
 from cac.algos.base import Algorithm
+from cac.imports import load_object
 
 _ALGORITHMS: dict[str, type[Algorithm]] = {}
 
@@ -28,9 +32,18 @@ def algorithm_names() -> tuple[str, ...]:
 
 
 def algorithm_class(name: str) -> type[Algorithm]:
-    """The class registered as ``name``; a clear error naming the choices otherwise."""
+    """The class registered as ``name`` or, for ``"module:Class"``, imported and registered; a
+    clear error naming the choices otherwise."""
+    if name not in _ALGORITHMS and ":" in name:
+        cls = load_object(name, "algorithm", "a class as module:Class, e.g. myalgo:MyAlgorithm")
+        if not (isinstance(cls, type) and issubclass(cls, Algorithm)):
+            raise ValueError(f"algorithm {name!r} is not a subclass of cac.algos.base.Algorithm")
+        register_algorithm(name, cls)
     if name not in _ALGORITHMS:
-        raise ValueError(f"unknown algo {name!r}; choose one of: {', '.join(_ALGORITHMS)}")
+        raise ValueError(
+            f"unknown algo {name!r}; choose one of: {', '.join(_ALGORITHMS)}, or name your own "
+            "class as module:Class"
+        )
     return _ALGORITHMS[name]
 
 

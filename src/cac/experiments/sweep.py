@@ -29,7 +29,7 @@ from typing import Any, TextIO
 from tqdm.auto import tqdm
 
 from cac.algos.config import TrainConfig
-from cac.algos.methods import METHODS
+from cac.algos.methods import METHODS, method_parts
 from cac.io import write_json
 from cac.rundir import RunLock, RunPaths, is_own_file, read_json
 from cac.runs import set_aside_path
@@ -52,7 +52,7 @@ class Job:
         """The resolved config this job trains (validated: a bad key or value is an error)."""
         from cac.algos.presets import preset_config
 
-        algo, method_overrides = METHODS[self.method]
+        algo, method_overrides = method_parts(self.method)
         overrides = {**method_overrides, **self.overrides}
         return preset_config(algo, self.system, self.preset, self.seed, **overrides)
 
@@ -75,11 +75,18 @@ def plan(
 ) -> list[Job]:
     """Every (system, method, seed) job, with clear errors for unknown names."""
     from cac.algos.presets import PRESETS
+    from cac.algos.registry import algorithm_class
     from cac.systems import check_system
 
-    unknown = [m for m in methods if m not in METHODS]
+    unknown = [m for m in methods if m not in METHODS and ":" not in m]
     if unknown:
-        raise ValueError(f"unknown method {unknown[0]!r}; choose from: {', '.join(METHODS)}")
+        raise ValueError(
+            f"unknown method {unknown[0]!r}; choose from: {', '.join(METHODS)}, or name your "
+            "own algorithm class as module:Class"
+        )
+    for method in methods:
+        if ":" in method:
+            algorithm_class(method)  # imports it here, with a clear error, before any job
     for system in systems:
         check_system(system)
     if preset not in PRESETS:

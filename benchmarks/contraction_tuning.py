@@ -221,6 +221,7 @@ table's seeds, copied in); β = 0.25 and 0.5 between them."""
 PENALTY: dict[str, tuple[str, dict[str, Any]]] = {
     "cac": ("cac", {}),
     "cac-no-penalty": ("cac", {"cac.actor_certificate": 0.0}),
+    "cac-actor-cert0.3": ("cac", {"cac.actor_certificate": 0.3}),
     "cac-actor-cert1": ("cac", {"cac.actor_certificate": 1.0}),
     "cac-cmg-steps32": ("cac", {"cac.cmg_steps": 32}),
     "fixed": ("cac-fixed-metric", {}),
@@ -232,7 +233,7 @@ penalty at weight 1 instead of 0.1 presses on the policy's part, 32 CMG steps a 
 of 16 on the metric's. Today's CAC, CAC without the penalty and the fixed metric are the
 10-seed table's seeds and ``benchmarks/runs/pvtol-no-penalty``'s, copied in. Run with
 ``--systems quadrotor`` too (its CAC certifies 81%, some gain 99%: the policy's part),
-without ``cac-cmg-steps32``."""
+without ``cac-cmg-steps32``, and there the weight 0.3 between 0.1 (84%) and 1 (90%)."""
 
 STUDIES = {
     "penalty": PENALTY,

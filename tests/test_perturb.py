@@ -54,20 +54,23 @@ def test_disturbance_and_mismatch_change_the_outcome():
         assert evaluate(plant, controller, bank).mauc_mean != nominal, spec
 
 
+class _Ramp:
+    """δu = 0.01·k at the k-th call, whatever the state: a delay shows as a shift of it."""
+
+    def __init__(self):
+        self.k = 0
+
+    def __call__(self, obs):
+        self.k += 1
+        return torch.full((obs.x.shape[0], 2), 0.01 * self.k)
+
+
 def test_delay_shifts_the_applied_control_by_k_steps():
     car = make_system("car")
     bank = _bank(car)
 
-    class Ramp:
-        def __init__(self):
-            self.k = 0
-
-        def __call__(self, obs):
-            self.k += 1
-            return torch.full((obs.x.shape[0], 2), 0.01 * self.k)
-
-    base = rollout(car, Ramp(), bank)
-    plant, delayed = perturb(car, Ramp(), Perturbation(delay=3))
+    base = rollout(car, _Ramp(), bank)
+    plant, delayed = perturb(car, _Ramp(), Perturbation(delay=3))
     late = rollout(plant, delayed, bank)
     u_ref = bank.references.u[bank.ref_index, :10]
     torch.testing.assert_close(late.u[:, :3], torch.clamp(u_ref[:, :3], car.u_min, car.u_max))
@@ -80,16 +83,8 @@ def test_command_delay_shifts_the_whole_command_by_k_steps():
     car = make_system("car")
     bank = _bank(car)
 
-    class Ramp:
-        def __init__(self):
-            self.k = 0
-
-        def __call__(self, obs):
-            self.k += 1
-            return torch.full((obs.x.shape[0], 2), 0.01 * self.k)
-
-    base = rollout(car, Ramp(), bank)
-    plant, delayed = perturb(car, Ramp(), parse_perturbation("command_delay=3"))
+    base = rollout(car, _Ramp(), bank)
+    plant, delayed = perturb(car, _Ramp(), parse_perturbation("command_delay=3"))
     late = rollout(plant, delayed, bank)
     zero = torch.clamp(torch.zeros_like(late.u[:, :3]), car.u_min, car.u_max)
     torch.testing.assert_close(late.u[:, :3], zero)

@@ -172,7 +172,7 @@ def test_an_algorithm_named_module_class_trains_evaluates_and_sweeps(tmp_path, m
     sweep = ["sweep", "--systems", "car", "--algos", f"ppo,{name}", "--seeds", "1"]
     result = cac_json(*sweep, "--preset", "smoke", "--out", "s", "--workers", "2")
     assert result["done"] == 2
-    run = tmp_path / "s" / "runs" / "car" / name / "seed0"
+    run = tmp_path / "s" / "runs" / "car" / "myalgo.OpenLoop_" / "seed0"
     assert json.loads((run / "summary.json").read_text())["mauc_mean"] == summary["mauc_mean"]
 
     monkeypatch.chdir(tmp_path)

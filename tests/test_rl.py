@@ -116,10 +116,19 @@ def test_ppo_config_names_the_bad_field():
         PPOConfig(gamma=1.5)
     # 64 × 256 = 16 384 transitions: minibatches of 1 000 would leave 384 out of every epoch.
     with pytest.raises(ValueError, match=r"ppo\.minibatch_size=1000 .* the last 384"):
-        PPOConfig(num_envs=64, rollout_steps=256, minibatch_size=1000)
+        PPOConfig(num_envs=64, rollout_steps=256, minibatch_size=1000).check_minibatches()
     with pytest.raises(ValueError, match="at least 2 transitions"):
-        PPOConfig(num_envs=1, rollout_steps=8, minibatch_size=1)
-    assert PPOConfig(num_envs=4, rollout_steps=8, minibatch_size=4096).minibatch_size == 4096
+        PPOConfig(num_envs=1, rollout_steps=8, minibatch_size=1).check_minibatches()
+    PPOConfig(num_envs=4, rollout_steps=8, minibatch_size=4096).check_minibatches()  # capped
+    # Checked for the algorithms that update with PPO, not for those that only collect.
+    from cac.algos.presets import preset_config
+
+    uneven = {"ppo.num_envs": 10}
+    for algo in ("ppo", "cac", "cac-fixed-metric"):
+        with pytest.raises(ValueError, match="does not divide"):
+            preset_config(algo, "car", "quick", **uneven)
+    for algo in ("c3m", "lqr"):
+        assert preset_config(algo, "car", "quick", **uneven).ppo.num_envs == 10
 
 
 def test_encoder_scales_by_the_boxes_and_wraps_angles():

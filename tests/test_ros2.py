@@ -227,6 +227,14 @@ def test_node_publishes_zero_far_from_the_reference_and_recovers():
     assert [row["status"] for row in core.log] == ["far from reference", "tracking"]
     assert core.log[0]["error"] == "position error 1.5 m"
     assert core.far_from_reference == 1 and core.failed_commands == 0 and core.k == 1
+    for bad in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="max_error must be a positive distance"):
+            TrackingCore(core.control, core.reference, core.u_min, core.u_max, max_error=bad)
+    from cac.ros2.node import _max_error
+
+    assert _max_error(0.0) is None and _max_error(1) == 1.0
+    with pytest.raises(ValueError, match="parameter max_error must be >= 0"):
+        _max_error(math.nan)
 
 
 def test_declare_parameters_reads_typed_values():

@@ -163,7 +163,6 @@ def test_cac_run_feeds_certify(tmp_path, capsys):
     assert main([*argv, "--policy", str(run / "policy.pt"), "--samples", "32", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["controller"] == "policy mean"
-    assert report["lam"] == 0.5  # the run's own λ, as for the Car by default
 
 
 def test_certify_takes_the_runs_own_rate(tmp_path, capsys):
@@ -174,6 +173,14 @@ def test_certify_takes_the_runs_own_rate(tmp_path, capsys):
     assert main([*argv, "--samples", "16", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["lam"] == 0.2
     assert main([*argv, "--samples", "16", "--lam", "0.3", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["lam"] == 0.3
+    # C3M's metric is certified at C3M's rate, not at CAC's section of the same config.
+    c3m = tmp_path / "c3m"
+    train = ["train", "--system", "car", "--algo", "c3m", "--preset", "smoke"]
+    assert main([*train, "--set", "c3m.ccm.lam=0.3", "--out", str(c3m), "--json"]) == 0
+    capsys.readouterr()
+    argv = ["certify", "--dynamics", str(c3m / "dynamics"), "--metric", str(c3m / "metric.pt")]
+    assert main([*argv, "--samples", "16", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["lam"] == 0.3
 
 

@@ -193,14 +193,15 @@ def cmd_certify(args: argparse.Namespace) -> int:
 
 
 def _run_lam(run_dir: Path) -> float:
-    """The contraction rate a run trained its metric at, or 0.5 outside a run directory."""
-    from cac.algos.loop import holds_run_config
+    """The contraction rate a run trained its metric at (C3M's own, CAC's otherwise), or 0.5
+    outside a run directory; a run's config that does not load is an error that names it."""
     from cac.rundir import RunPaths
     from cac.runs import load_run_config
 
-    if not holds_run_config(RunPaths.of(run_dir)):
+    if not RunPaths.of(run_dir).config.is_file():
         return 0.5
-    return load_run_config(run_dir).cac.ccm.lam
+    config = load_run_config(run_dir)
+    return (config.c3m if config.algo == "c3m" else config.cac).ccm.lam
 
 
 def _parse_overrides(pairs: Sequence[str]) -> dict[str, object]:
@@ -677,8 +678,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--lam",
         type=_positive_float,
-        help="contraction rate λ > 0 (default: the λ of the run whose metric.pt it is, from "
-        "its config.json beside it, else 0.5)",
+        help="contraction rate λ > 0 (default: the λ the run whose metric.pt it is trained "
+        "it at, from its config.json beside it, else 0.5)",
     )
     p.add_argument("--samples", type=_positive_int, default=2048, help="states per set")
     p.add_argument("--seed", type=_seed, default=0, help="random seed of the sampled states")

@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 
 from cac.algos.config import TrainConfig, from_dict, replace, to_dict
-from cac.algos.methods import METHODS, method_of
+from cac.algos.methods import method_of, method_parts
 from cac.algos.presets import PRESETS, preset_config
 from cac.algos.registry import algorithm_class
 from cac.eval.banks import make_bank
@@ -179,7 +179,7 @@ def variant_of(config: TrainConfig) -> str:
     differ, as ``key=value`` in the form ``--set`` takes (``"ppo.gae_lambda=0.9"``); ``""``
     for a run of the preset itself. A preset changed since the run was trained shows here
     too: the run is then not today's preset."""
-    algo, overrides = METHODS.get(method_of(config), (config.algo, {}))
+    algo, overrides = method_parts(method_of(config))
     if config.preset in PRESETS:
         base = preset_config(algo, config.system, config.preset, config.seed, **overrides)
     else:

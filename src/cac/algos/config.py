@@ -243,9 +243,11 @@ class TrainConfig:
     def __post_init__(self) -> None:
         check_system(self.system)
         # Imported here: the registry imports the algorithms, which import this module.
+        from cac.algos.ppo import PPOAlgorithm
         from cac.algos.registry import algorithm_class
 
-        algorithm_class(self.algo)
+        if issubclass(algorithm_class(self.algo), PPOAlgorithm):
+            self.ppo.check_minibatches()
         check_seed(self.seed, "seed")
         for name in ("total_steps", "eval_every", "checkpoint_every", "threads"):
             if getattr(self, name) < 1:

@@ -9,8 +9,9 @@ A :class:`Perturbation` changes the *plant* the controller is evaluated on, neve
 - ``noise`` σ: Gaussian noise of std σ·half-width(U) added to the applied control;
 - ``delay`` k: the controller's δu reaches the plant k steps late (δu = 0 before), the
   reference's feed-forward u* on time: latency in sensing and computation, with u* scheduled;
-- ``command_delay`` k: the whole command u = u* + δu reaches the plant k steps late (u = 0
-  before, the robot at rest): latency in the actuation, which delays the feed-forward too.
+- ``command_delay`` k: the whole command u = u* + δu reaches the plant k steps late (u = 0,
+  clipped to U, before the first arrives: no command yet, which is rest for a ground robot
+  and no thrust for a flyer): latency in the actuation, which delays the feed-forward too.
 """
 
 from __future__ import annotations

@@ -100,7 +100,9 @@ def sim_to_real(
                 }
             )
             if draw == 0:
-                trajectories.setdefault(method, result.rollout)
+                # One panel per row of the table: a method at each preset and budget.
+                row = f"{method} ({config.preset}, {config.total_steps:,} steps)"
+                trajectories.setdefault(row, result.rollout)
     frame = pd.DataFrame(rows)
     atomic_write(out / "sim2real.csv", lambda p: frame.to_csv(p, index=False))
     lines = [

@@ -61,8 +61,9 @@ def job_dir(out: str | Path, system: str, method: str, seed: int) -> Path:
     """Where the sweep ``out`` keeps a job's run: ``OUT/runs/SYSTEM/METHOD/seedS``."""
     from cac.systems import system_name
 
-    # A module:Class system's directory is its registry name, free of the colon.
-    return Path(out) / "runs" / system_name(system) / method / f"seed{seed}"
+    # A module:Class system's directory is its registry name, and a module:Class method's is
+    # module.Class: free of the colon (not a file-name character everywhere, a host to rsync).
+    return Path(out) / "runs" / system_name(system) / method.replace(":", ".") / f"seed{seed}"
 
 
 def plan(

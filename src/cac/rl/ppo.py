@@ -75,7 +75,11 @@ class PPOConfig:
             raise ValueError(f"ppo.entropy_coef must be non-negative, got {self.entropy_coef}")
         check_widths("ppo.actor_hidden", self.actor_hidden)
         check_widths("ppo.critic_hidden", self.critic_hidden)
-        # Every transition takes part in every epoch, and a minibatch's advantages have a spread.
+
+    def check_minibatches(self) -> None:
+        """Refuse a batch geometry the PPO update cannot use whole: every transition takes part
+        in every epoch, and a minibatch's advantages need a spread to be normalised. Checked
+        for the algorithms that update with PPO (collecting alone, as C3M does, needs none)."""
         size = self.num_envs * self.rollout_steps
         batch = min(self.minibatch_size, size)
         if batch < 2:

@@ -68,6 +68,10 @@ class TrackingCore:
     """Ticks that published zero because the controller raised or returned a non-finite u."""
     log: list[dict[str, float | str]] = field(default_factory=list)
 
+    def __post_init__(self) -> None:
+        if self.max_error is not None and not 0 < self.max_error < math.inf:
+            raise ValueError(f"max_error must be a positive distance in m, got {self.max_error}")
+
     @property
     def time_scale(self) -> int:
         """The L_max of t = k / L_max."""

@@ -11,14 +11,15 @@ Python)::
 Parameters: ``model``, ``reference``, ``stamped`` (publish TwistStamped instead of Twist),
 ``odom_topic``, ``pose_topic`` (a geometry_msgs/PoseStamped topic, e.g. motion capture; used
 instead of odometry when set), ``cmd_topic`` (default /cmd_vel), ``odom_timeout`` (s),
-``max_error`` (m, default 1: zero velocity while the position is farther than this from the
-reference; 0 turns the check off), ``log`` (CSV of x, x*, u and per-step latency, written on
-shutdown).
+``max_error`` (m, default 1.0: zero velocity while the position is farther than this from the
+reference; 0.0 turns the check off, a float as ROS types it), ``log`` (CSV of x, x*, u and
+per-step latency, written on shutdown).
 """
 
 from __future__ import annotations
 
 import csv
+import math
 import sys
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -105,6 +106,14 @@ def declare_parameters(node: Any) -> NodeParameters:
     )
 
 
+def _max_error(value: float) -> float | None:
+    """The ``max_error`` parameter: metres, 0 for no check; anything else is refused."""
+    value = float(value)
+    if not 0 <= value < math.inf:
+        raise ValueError(f"parameter max_error must be >= 0 m (0: no check), got {value}")
+    return value or None
+
+
 def write_log(path: str, rows: list[dict[str, Any]]) -> None:
     keys = list(dict.fromkeys(k for row in rows for k in row))
     with open(path, "w", newline="") as f:
@@ -145,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         float(params.odom_timeout),
         clock=lambda: node.get_clock().now().nanoseconds * 1e-9,
         max_steps=int(meta["max_steps"]),
-        max_error=float(params.max_error) if params.max_error > 0 else None,
+        max_error=_max_error(params.max_error),
     )
     messages = SimpleNamespace(
         Twist=geometry.Twist,

@@ -198,14 +198,11 @@ class PerturbedController:
 
     def __call__(self, obs: Observation) -> Tensor:
         du = self.controller(obs)
-        if self.whole:
-            # The simulator applies u* + δu: the δu that makes it the command sent k steps ago.
-            self.queue.append(obs.u_ref + du)
-            sent = self.queue[0] if len(self.queue) > self.delay else torch.zeros_like(du)
-            applied = sent - obs.u_ref
-        else:
-            self.queue.append(du)
-            applied = self.queue[0] if len(self.queue) > self.delay else torch.zeros_like(du)
+        # What is late: δu, or the whole u* + δu; the simulator adds today's u* back.
+        offset = obs.u_ref if self.whole else torch.zeros_like(du)
+        self.queue.append(du + offset)
+        sent = self.queue[0] if len(self.queue) > self.delay else torch.zeros_like(du)
+        applied = sent - offset
         if self.noise > 0:
             z = torch.randn(du.shape, generator=self.generator, dtype=du.dtype)
             applied = applied + self.noise * self.scale.to(du) * z

@@ -1,5 +1,6 @@
 import dataclasses
 import json
+import shutil
 
 import pandas as pd
 import pytest
@@ -182,6 +183,21 @@ def test_certify_takes_the_runs_own_rate(tmp_path, capsys):
     argv = ["certify", "--dynamics", str(c3m / "dynamics"), "--metric", str(c3m / "metric.pt")]
     assert main([*argv, "--samples", "16", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["lam"] == 0.3
+    # The file records its λ: a metric copied out of its run keeps it.
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    shutil.copy(c3m / "metric.pt", alone / "metric.pt")
+    argv = ["certify", "--dynamics", str(c3m / "dynamics"), "--metric", str(alone / "metric.pt")]
+    assert main([*argv, "--samples", "16", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["lam"] == 0.3
+    # A file saved before λ was recorded: its run's config gives it, or 0.5 outside a run.
+    payload = torch.load(c3m / "metric.pt", weights_only=True)
+    del payload["extra"]["lam"]
+    for where, lam in ((c3m, 0.3), (alone, 0.5)):
+        torch.save(payload, where / "metric.pt")
+        metric = ["--metric", str(where / "metric.pt"), "--samples", "16", "--json"]
+        assert main(["certify", "--dynamics", str(c3m / "dynamics"), *metric]) == 0
+        assert json.loads(capsys.readouterr().out)["lam"] == lam
 
 
 def test_lqr_run_directory_works_with_eval(tmp_path, capsys):

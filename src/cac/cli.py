@@ -180,7 +180,7 @@ def cmd_certify(args: argparse.Namespace) -> int:
             f"the dynamics are for {learned.name}, the metric for {cmg.config.system}"
             + (f", the policy for {policy.config.system}" if policy else "")
         )
-    lam = args.lam if args.lam is not None else _run_lam(Path(args.metric).parent)
+    lam = args.lam if args.lam is not None else _metric_lam(Path(args.metric))
     report = certify(learned, make_system(learned.name), cmg, policy, lam, args.samples, args.seed)
     report.update(dynamics=str(args.dynamics), metric=str(args.metric), policy=args.policy)
     if args.out:
@@ -192,12 +192,18 @@ def cmd_certify(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_lam(run_dir: Path) -> float:
-    """The contraction rate a run trained its metric at (C3M's own, CAC's otherwise), or 0.5
-    outside a run directory; a run's config that does not load is an error that names it."""
+def _metric_lam(path: Path) -> float:
+    """The contraction rate the metric at ``path`` was trained at: as the file records it,
+    else as its run's config gives it (C3M's own, CAC's otherwise; files saved before λ was
+    recorded), else 0.5; a run's config that does not load is an error that names it."""
+    from cac.certificates.metric import metric_lam
     from cac.rundir import RunPaths
     from cac.runs import load_run_config
 
+    recorded = metric_lam(path)
+    if recorded is not None:
+        return recorded
+    run_dir = path.parent
     if not RunPaths.of(run_dir).config.is_file():
         return 0.5
     config = load_run_config(run_dir)
@@ -678,8 +684,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--lam",
         type=_positive_float,
-        help="contraction rate λ > 0 (default: the λ the run whose metric.pt it is trained "
-        "it at, from its config.json beside it, else 0.5)",
+        help="contraction rate λ > 0 (default: the λ the metric was trained at, as "
+        "metric.pt records it or, for an older file, its run's config.json beside it; else 0.5)",
     )
     p.add_argument("--samples", type=_positive_int, default=2048, help="states per set")
     p.add_argument("--seed", type=_seed, default=0, help="random seed of the sampled states")

@@ -90,7 +90,7 @@ class C3MAlgorithm(RolloutAlgorithm):
 
     def save_best(self, run: RunPaths, extra: dict[str, Any]) -> None:
         save_c3m(run.policy, self.policy, extra)
-        save_metric(run.metric, self.cmg, extra)
+        save_metric(run.metric, self.cmg, self.config.c3m.ccm.lam, extra)
 
     @classmethod
     def load_policy(cls, run: RunPaths, config: TrainConfig) -> C3MController:

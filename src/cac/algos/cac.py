@@ -273,4 +273,4 @@ class CACAlgorithm(PPOAlgorithm):
 
     def save_best(self, run: RunPaths, extra: dict[str, Any]) -> None:
         super().save_best(run, extra)
-        save_metric(run.metric, self.cmg, extra)
+        save_metric(run.metric, self.cmg, self.config.cac.ccm.lam, extra)

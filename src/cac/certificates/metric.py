@@ -19,7 +19,7 @@ from typing import Any, cast
 import torch
 from torch import Tensor, nn
 
-from cac.checkpoints import load_network, save_network
+from cac.checkpoints import load_network, load_payload, save_network
 from cac.models.mlp import mlp
 from cac.systems.base import ControlAffineSystem
 
@@ -254,10 +254,20 @@ def diagonal_metric(diagonal: Tensor) -> Callable[[Tensor], Tensor]:
 
 
 def save_metric(
-    path: str | Path, cmg: MetricGenerator, extra: dict[str, Any] | None = None
+    path: str | Path,
+    cmg: MetricGenerator,
+    lam: float | None = None,
+    extra: dict[str, Any] | None = None,
 ) -> None:
-    """Write the CMG's config and weights to ``path`` atomically (loadable with weights_only)."""
-    save_network(path, "cac-metric", cmg.config, cmg, extra)
+    """Write the CMG's config and weights to ``path`` atomically (loadable with weights_only),
+    with ``lam``, the contraction rate λ it was trained at, if known."""
+    save_network(path, "cac-metric", cmg.config, cmg, {**(extra or {}), "lam": lam})
+
+
+def metric_lam(path: str | Path) -> float | None:
+    """The λ the metric at ``path`` was trained at; None for a file saved without it."""
+    lam = load_payload(path, "cac-metric", "metric")["extra"].get("lam")
+    return None if lam is None else float(lam)
 
 
 def load_metric(path: str | Path) -> MetricGenerator:

@@ -142,6 +142,7 @@ class OpenLoop_(RolloutAlgorithm):
 def test_an_algorithm_named_module_class_trains_evaluates_and_sweeps(tmp_path, monkeypatch):
     """From the shell, a user's algorithm is ``--algo module:Class``: a fresh interpreter imports
     it from the current directory to train, to evaluate the run, and in a sweep's workers."""
+    import importlib.util
     import os
     import subprocess
     import sys
@@ -174,6 +175,13 @@ def test_an_algorithm_named_module_class_trains_evaluates_and_sweeps(tmp_path, m
     assert result["done"] == 2
     run = tmp_path / "s" / "runs" / "car" / "myalgo.OpenLoop_" / "seed0"
     assert json.loads((run / "summary.json").read_text())["mauc_mean"] == summary["mauc_mean"]
+    if importlib.util.find_spec("ray") is not None:
+        # A local Ray cluster's workers are other interpreters too, started by Ray.
+        sweep = ["sweep", "--systems", "car", "--algos", name, "--seeds", "1", "--preset", "smoke"]
+        result = cac_json(*sweep, "--out", "ray", "--workers", "1", "--backend", "ray")
+        assert result["done"] == 1
+        run = tmp_path / "ray" / "runs" / "car" / "myalgo.OpenLoop_" / "seed0"
+        assert json.loads((run / "summary.json").read_text())["mauc_mean"] == summary["mauc_mean"]
 
     monkeypatch.chdir(tmp_path)
     with pytest.raises(ValueError, match="algorithm 'myalgo:nope': module 'myalgo' has no"):

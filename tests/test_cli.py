@@ -48,8 +48,30 @@ def test_simulate_writes_tables_plot_and_json(tmp_path, capsys):
     assert (out / "steps.csv").stat().st_size > 0
     assert (out / "tracking.png").read_bytes()[:4] == b"\x89PNG"
     assert json.loads((out / "summary.json").read_text()) == summary
-    assert main(args) == 0
+    # A second simulation into the same directory asks first.
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "is not empty (curve.csv, episodes.csv," in err and "pass --force" in err
+    assert json.loads((out / "summary.json").read_text()) == summary
+    assert main([*args, "--force"]) == 0
     assert "MAUC" in capsys.readouterr().out
+
+
+def test_simulate_never_writes_into_a_run(tmp_path, capsys):
+    from cac.algos.config import to_dict
+    from cac.algos.presets import preset_config
+
+    run = tmp_path / "run"
+    run.mkdir()
+    config = json.dumps(to_dict(preset_config("ppo", "car", "smoke")))
+    (run / "config.json").write_text(config)
+    (run / "summary.json").write_text('{"mauc_mean": 1.0}')
+    for out in (run, run / "test"):
+        args = ["simulate", "--system", "car", "--out", str(out), "--force"]
+        assert main(args) == 2
+        assert f"the training run {run}" in capsys.readouterr().err
+    assert (run / "summary.json").read_text() == '{"mauc_mean": 1.0}'
+    assert sorted(p.name for p in run.iterdir()) == ["config.json", "summary.json"]
 
 
 def test_bench_sim_json(capsys):
@@ -114,8 +136,12 @@ def test_fit_dynamics_json(tmp_path, capsys):
     config = json.dumps(to_dict(preset_config("cac", "turtlebot", "smoke")))
     (run / "config.json").write_text(config)
     assert main([*argv[:4], str(run), *argv[5:], "--force"]) == 2
-    assert "holds a training run" in capsys.readouterr().err
+    assert f"holds the training run {run}" in capsys.readouterr().err
     assert (run / "config.json").read_text() == config
+    # So is the model folder of one: the run would resume with a model it was not trained on.
+    assert main([*argv[:4], str(run / "dynamics"), *argv[5:], "--force"]) == 2
+    assert f"is inside the training run {run}" in capsys.readouterr().err
+    assert not (run / "dynamics" / "model.pt").exists()
 
 
 def test_certify_report_with_and_without_policy(tmp_path, capsys):

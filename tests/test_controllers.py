@@ -135,7 +135,7 @@ def test_a_wrong_outside_controller_is_a_one_line_error_naming_it(
     ],
 )
 def test_a_wrong_controller_spec_is_a_one_line_error(spec, message, tmp_path, capsys):
-    argv = ["simulate", "--system", "car", "--controller", spec, "--out", str(tmp_path)]
+    argv = ["simulate", "--system", "car", "--controller", spec, "--out", str(tmp_path / "out")]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and f"controller {spec!r}" in err and message in err, err
@@ -161,6 +161,6 @@ def test_diagnostics_of_an_outside_controller_reach_the_summary(module_dir, tmp_
         )
     )
     argv = ["simulate", "--system", "turtlebot", "--controller", "counting:Counting"]
-    assert main([*argv, "--bank", "validation", "--out", str(tmp_path), "--json"]) == 0
+    assert main([*argv, "--bank", "validation", "--out", str(tmp_path / "out"), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["controller_calls"] > 0

@@ -118,6 +118,10 @@ def test_save_load_round_trip_and_bad_files(tmp_path):
         load_dynamics(tmp_path)
     with pytest.raises(FileNotFoundError, match="holds no dynamics model"):
         load_dynamics(tmp_path / "missing")
+    for text, message in (("[1, 2]", "not a dynamics config"), ("{oops", "is not valid JSON")):
+        (tmp_path / "config.json").write_text(text)
+        with pytest.raises(ValueError, match=message):
+            load_dynamics(tmp_path)
 
 
 def test_config_validation_names_the_field():

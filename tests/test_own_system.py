@@ -278,6 +278,16 @@ def test_a_spec_whose_references_start_outside_X_is_refused():
         _spec(control_units=("N", "N"))
 
 
+def test_a_wrapped_angle_must_span_a_turn():
+    """The step wraps to [0, 2π) and then clips to X: θ bounds of [−π, π] would clip θ = −0.15
+    (reached from −0.05 at ω = −1) to π, so they are refused."""
+    turn = ((-1.0, 0.0), (1.0, 2 * math.pi))
+    assert _spec(x_bounds=turn, wrapped_idx=(1,)).wrapped_idx == (1,)
+    half = ((-1.0, -math.pi), (1.0, math.pi))
+    with pytest.raises(ValueError, match=r"toy: the wrapped angle v must have x_bounds \[0, 2π\]"):
+        _spec(x_bounds=half, x0_bounds=((0.0, 0.0), (0.0, 0.0)), wrapped_idx=(1,))
+
+
 def test_segway_and_cartpole_are_registered_like_a_user_system():
     """Shipped through the same API: their module:Class names are the same classes."""
     for name, path in (

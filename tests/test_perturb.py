@@ -168,6 +168,16 @@ def test_eval_perturb_and_robustness_commands(tmp_path, capsys):
     assert "--vary takes" in capsys.readouterr().err
     assert main(["robustness", str(run), "--vary", "delay", "--levels", "inf", "--out", str(out)])
     assert "--levels must be finite, got inf" in capsys.readouterr().err
+    # Every level is checked before the first is evaluated, and a repeated one is refused.
+    fresh = ["--out", str(tmp_path / "rob2")]
+    for levels, message in (
+        ("0,1,-1", "delay levels are whole steps, got -1.0"),
+        ("0,2,2", "--levels repeats 2"),
+        ("a,b", "--levels takes numbers separated by commas, got 'a,b'"),
+    ):
+        assert main(["robustness", str(run), "--vary", "delay", "--levels", levels, *fresh]) == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "rob2").exists()
 
 
 def test_real_robot_draws_follow_the_stated_distribution():

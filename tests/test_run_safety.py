@@ -137,8 +137,30 @@ def test_set_of_a_named_field_is_a_clear_error(tmp_path, capsys, flag, message):
 
 
 @pytest.mark.parametrize(
+    ("algo", "flag", "message"),
+    [
+        ("ppo", "cac.metric_weights=[1,2,3,4]", "ppo does not read cac.metric_weights"),
+        ("cac", "c3m.ccm.lam=0.3", "cac does not read c3m.ccm.lam"),
+        ("lqr", "ppo.epochs=3", "lqr does not read ppo.epochs"),
+    ],
+)
+def test_a_setting_the_method_never_reads_is_refused(tmp_path, capsys, algo, flag, message):
+    assert main(["config", "--system", "car", "--algo", algo, "--set", flag]) == 2
+    assert message in capsys.readouterr().err
+    out = tmp_path / "run"
+    assert _train(out, "--set", flag, algo=algo) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists() or not any(out.iterdir())
+    seeds = ["train", "--system", "car", "--algo", algo, "--preset", "smoke", "--seeds", "0-1"]
+    assert main([*seeds, "--out", str(out), "--set", flag]) == 2
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
     ("flag", "message"),
     [
+        ("cac.cmg_warmup_target=-1", "cac.cmg_warmup_target must be >= 0, got -1"),
+        ("cac.ccm.lam=1e308", "lam must lie in (0, 1000], got 1e+308"),
         ("ppo.actor_hidden=[1.5]", "ppo.actor_hidden[0] must be an integer, got 1.5"),
         ("ppo.critic_hidden=[-1]", "ppo.critic_hidden must hold positive integers"),
         ("cac.dynamics.hidden=[64,0]", "cac.dynamics.hidden must hold positive integers"),

@@ -455,11 +455,16 @@ def test_a_setting_the_method_never_reads_leaves_its_runs_current(tmp_path, caps
     out = tmp_path / "sweep"
     assert main(_sweep_argv(out)) == 0
     capsys.readouterr()
-    # LQR reads lqr and cac.dynamics only: CAC's CMG and PPO's update are not its config.
-    assert main(_sweep_argv(out, "--set", "cac.cmg_steps=7", "--set", "ppo.epochs=3")) == 0
+    # LQR reads lqr and cac.dynamics only: PPO's update is not its config, so a sweep that adds
+    # PPO with another update trains PPO and keeps LQR's run.
+    both = [arg if arg != "lqr" else "lqr,ppo" for arg in _sweep_argv(out, "--set", "ppo.epochs=1")]
+    assert main(both) == 0
     assert json.loads(capsys.readouterr().out)["skipped"] == 1
     assert main(_sweep_argv(out, "--set", "cac.dynamics.lr=0.01")) == 2
     assert "cac.dynamics.lr" in capsys.readouterr().err
+    # A setting no method of the sweep reads is refused: it would change nothing.
+    assert main(_sweep_argv(out, "--set", "ppo.epochs=3")) == 2
+    assert "lqr does not read ppo.epochs" in capsys.readouterr().err
 
 
 def test_used_config_keeps_the_scalars_and_the_named_sections():

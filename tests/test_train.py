@@ -105,7 +105,7 @@ def test_config_validation_names_the_field():
         replace(base, {"ppo.nope": 1})
     with pytest.raises(ValueError, match=r"ppo\.num_envs must be an integer"):
         replace(base, {"ppo.num_envs": "many"})
-    with pytest.raises(ValueError, match=r"cac\.ccm\.lam must be positive"):
+    with pytest.raises(ValueError, match=r"cac\.ccm\.lam must lie in \(0, 1000\]"):
         replace(base, {"cac.ccm.lam": -1.0})
     with pytest.raises(ValueError, match="unknown system"):
         TrainConfig(system="boat")
@@ -121,7 +121,7 @@ def test_a_partial_section_keeps_its_parent_fields_defaults():
         True,
     )
     assert (config.c3m.ccm.pd_form, config.c3m.ccm.w2_squared) == ("random", False)
-    with pytest.raises(ValueError, match=r"cac\.ccm\.lam must be positive"):
+    with pytest.raises(ValueError, match=r"cac\.ccm\.lam must lie in \(0, 1000\]"):
         from_dict(TrainConfig, {"cac": {"ccm": {"lam": 0.0}}})
 
 
@@ -182,7 +182,14 @@ def test_certify_takes_the_runs_own_rate(tmp_path, capsys):
     capsys.readouterr()
     argv = ["certify", "--dynamics", str(c3m / "dynamics"), "--metric", str(c3m / "metric.pt")]
     assert main([*argv, "--samples", "16", "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["lam"] == 0.3
+    open_loop = json.loads(capsys.readouterr().out)
+    assert open_loop["lam"] == 0.3
+    # Its controller is certified as a PPO or CAC actor is: on the states it visits, with its K.
+    assert main([*argv, "--policy", str(c3m / "policy.pt"), "--samples", "16", "--json"]) == 0
+    closed = json.loads(capsys.readouterr().out)
+    assert closed["controller"] == "policy mean" and open_loop["controller"].startswith("open")
+    assert closed["trajectory"] != open_loop["trajectory"]
+    assert closed["uniform"]["true"].keys() == open_loop["uniform"]["true"].keys()
     # The file records its λ: a metric copied out of its run keeps it.
     alone = tmp_path / "alone"
     alone.mkdir()

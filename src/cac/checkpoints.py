@@ -22,18 +22,28 @@ def save_payload(path: str | Path, kind: str, payload: dict[str, Any]) -> None:
     atomic_write(Path(path), lambda p: torch.save({"kind": kind, **payload}, p))
 
 
-def load_payload(path: str | Path, kind: str, what: str) -> dict[str, Any]:
-    """The payload saved with ``kind``; ``what`` names it in errors ("policy", "metric", …)."""
-    path = Path(path)
+def _read(path: Path, what: str) -> Any:
     if not path.is_file():
         raise FileNotFoundError(f"no {what} checkpoint at {path}")
     try:
-        payload = torch.load(path, weights_only=True)
+        return torch.load(path, weights_only=True)
     except Exception as e:  # torch raises several types for truncated or foreign files
         raise ValueError(f"{path}: not a readable checkpoint ({e})") from None
+
+
+def load_payload(path: str | Path, kind: str, what: str) -> dict[str, Any]:
+    """The payload saved with ``kind``; ``what`` names it in errors ("policy", "metric", …)."""
+    payload = _read(Path(path), what)
     if not isinstance(payload, dict) or payload.get("kind") != kind:
         raise ValueError(f"{path}: not a cac {what} checkpoint")
     return payload
+
+
+def saved_kind(path: str | Path, what: str) -> str | None:
+    """The ``kind`` a checkpoint was saved with; None for a file of another format."""
+    payload = _read(Path(path), what)
+    kind = payload.get("kind") if isinstance(payload, dict) else None
+    return kind if isinstance(kind, str) else None
 
 
 def save_network(

@@ -6,7 +6,8 @@ import argparse
 import json
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
@@ -70,20 +71,21 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     controller = make_controller(args.controller, system)
     bank = make_bank(system, args.bank)
     out = Path(args.out)
-    summary = {
-        "system": system.name,
-        "controller": args.controller,
-        **score(
-            system,
-            controller,
-            bank,
-            out=out,
-            title=f"{system.name}: {args.controller}",
-            progress=not args.json,
-        ),
-        "out": str(out),
-    }
-    write_json(out / "summary.json", summary)
+    with _results_dir(out, args.force, "its tables and summary are replaced"):
+        summary = {
+            "system": system.name,
+            "controller": args.controller,
+            **score(
+                system,
+                controller,
+                bank,
+                out=out,
+                title=f"{system.name}: {args.controller}",
+                progress=not args.json,
+            ),
+            "out": str(out),
+        }
+        write_json(out / "summary.json", summary)
     if args.json:
         _print_json(summary)
     else:
@@ -95,6 +97,37 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         )
         _print_written(out)
     return 0
+
+
+@contextmanager
+def _results_dir(out: Path, force: bool, replaced: str) -> Iterator[None]:
+    """Hold the writer's lock on ``out``, a directory for a command's results, once it is known
+    to be neither a training run nor inside one, and empty unless ``force``. A directory this
+    made is removed again if the command fails before writing into it."""
+    from cac.algos.loop import holds_run_config
+    from cac.rundir import RunLock, RunPaths, user_files
+
+    for run in (out, out.parent):
+        if holds_run_config(RunPaths.of(run)):
+            where = "holds" if run == out else "is inside"
+            raise ValueError(f"{out} {where} the training run {run}; choose an --out outside it")
+    made = not out.exists()
+    lock = RunLock(out).acquire()
+    try:
+        shown = user_files(out)
+        if shown and not force:
+            raise ValueError(
+                f"{out} is not empty ({shown}); choose another --out, or pass --force ({replaced})"
+            )
+        yield
+    except BaseException:
+        lock.release()
+        if made and not user_files(out):
+            lock.path.unlink(missing_ok=True)
+            with suppress(OSError):  # a temporary file left by a failed write stays
+                out.rmdir()
+        raise
+    lock.release()
 
 
 def cmd_bench_sim(args: argparse.Namespace) -> int:
@@ -122,8 +155,6 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
 
 def cmd_fit_dynamics(args: argparse.Namespace) -> int:
     from cac.algos.fit_dynamics import DynamicsConfig, fit_and_report, save_dynamics
-    from cac.algos.loop import holds_run_config
-    from cac.rundir import RunLock, RunPaths, user_files
 
     config = DynamicsConfig(
         system=args.system,
@@ -133,22 +164,9 @@ def cmd_fit_dynamics(args: argparse.Namespace) -> int:
         heldout_transitions=max(1, args.transitions // 10),
     )
     out = Path(args.out)
-    lock = RunLock(out).acquire()
-    try:
-        if holds_run_config(RunPaths.of(out)):
-            raise ValueError(
-                f"{out} holds a training run; a run keeps its model in {out / 'dynamics'}"
-            )
-        shown = user_files(out)
-        if shown and not args.force:
-            raise ValueError(
-                f"{out} is not empty ({shown}); choose another --out, or pass --force to "
-                "replace a model there"
-            )
+    with _results_dir(out, args.force, "a model there is replaced"):
         result = fit_and_report(config, progress=not args.json)
         save_dynamics(out, config, result)
-    finally:
-        lock.release()
     m = dict(result.metrics, out=str(args.out))
     if args.json:
         _print_json(m)
@@ -165,14 +183,13 @@ def cmd_fit_dynamics(args: argparse.Namespace) -> int:
 def cmd_certify(args: argparse.Namespace) -> int:
     from cac.algos.fit_dynamics import load_dynamics
     from cac.certificates.metric import load_metric
-    from cac.experiments.certify import certify, format_report
+    from cac.experiments.certify import certify, format_report, load_feedback_policy
     from cac.io import write_json
-    from cac.models.policy import load_policy
     from cac.systems import make_system, system_name
 
     learned = load_dynamics(args.dynamics)
     cmg = load_metric(args.metric)
-    policy = None if args.policy is None else load_policy(args.policy)
+    policy = None if args.policy is None else load_feedback_policy(args.policy)
     # A policy names its system as the run does (module:Class for a user's own robot).
     policy_system = None if policy is None else system_name(policy.config.system)
     if cmg.config.system != learned.name or policy_system not in (None, learned.name):
@@ -228,15 +245,15 @@ def _parse_overrides(pairs: Sequence[str]) -> dict[str, object]:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from cac.algos.loop import train
-    from cac.algos.presets import preset_config
+    from cac.algos.presets import check_read, preset_config
 
     if args.seeds is not None:
         if args.seed is not None:
             raise ValueError("give --seed or --seeds, not both")
         return _train_seeds(args)
-    config = preset_config(
-        args.algo, args.system, args.preset, args.seed or 0, **_parse_overrides(args.set)
-    )
+    overrides = _parse_overrides(args.set)
+    config = preset_config(args.algo, args.system, args.preset, args.seed or 0, **overrides)
+    check_read([args.algo], [args.system], args.preset, overrides)
     summary = train(
         config,
         args.out,
@@ -260,12 +277,13 @@ def cmd_train(args: argparse.Namespace) -> int:
 def _train_seeds(args: argparse.Namespace) -> int:
     """``cac train --seeds A-B``: one process, one run directory ``OUT/seedS`` per seed."""
     from cac.algos.loop import train_seeds
-    from cac.algos.presets import preset_config
+    from cac.algos.presets import check_read, preset_config
 
     overrides = _parse_overrides(args.set)
     configs = [
         preset_config(args.algo, args.system, args.preset, s, **overrides) for s in args.seeds
     ]
+    check_read([args.algo], [args.system], args.preset, overrides)
     outs = [Path(args.out) / f"seed{s}" for s in args.seeds]
     summaries = train_seeds(
         configs,
@@ -307,11 +325,11 @@ def _seed_list(text: str) -> list[int]:
 
 def cmd_config(args: argparse.Namespace) -> int:
     from cac.algos.config import describe_config, to_dict
-    from cac.algos.presets import preset_config
+    from cac.algos.presets import check_read, preset_config
 
-    config = preset_config(
-        args.algo, args.system, args.preset, args.seed or 0, **_parse_overrides(args.set)
-    )
+    overrides = _parse_overrides(args.set)
+    config = preset_config(args.algo, args.system, args.preset, args.seed or 0, **overrides)
+    check_read([args.algo], [args.system], args.preset, overrides)
     fields = describe_config(config)
     if args.json:
         _print_json({"config": to_dict(config), "fields": [f._asdict() for f in fields]})
@@ -373,16 +391,12 @@ def _print_written(out: Path) -> None:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
+    from cac.algos.presets import check_read
     from cac.experiments.sweep import plan, run_sweep
 
-    jobs = plan(
-        _names(args.systems),
-        _names(args.algos),
-        range(args.seeds),
-        args.preset,
-        args.out,
-        _parse_overrides(args.set),
-    )
+    systems, algos, overrides = _names(args.systems), _names(args.algos), _parse_overrides(args.set)
+    jobs = plan(systems, algos, range(args.seeds), args.preset, args.out, overrides)
+    check_read(algos, systems, args.preset, overrides)
     results = run_sweep(
         jobs,
         args.out,
@@ -428,7 +442,12 @@ def _print_table_result(result: dict[str, Any], as_json: bool) -> int:
 def cmd_robustness(args: argparse.Namespace) -> int:
     from cac.experiments.robustness import robustness_sweep
 
-    levels = [float(v) for v in _names(args.levels)]
+    try:
+        levels = [float(v) for v in _names(args.levels)]
+    except ValueError:
+        raise ValueError(
+            f"--levels takes numbers separated by commas, got {args.levels!r}"
+        ) from None
     result = robustness_sweep(args.runs, args.vary, levels, args.out, args.base or "")
     return _print_table_result(result, args.json)
 
@@ -645,6 +664,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--bank", choices=SPLITS, default="test", help="evaluation bank")
     p.add_argument("--out", required=True, help="directory for the tables, plot and summary")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="write into an --out directory that holds files (its tables and summary are "
+        "replaced; never a training run's directory)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_simulate)
 
@@ -680,7 +705,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("certify", help="check the CCM conditions of a metric on held-out states")
     p.add_argument("--dynamics", required=True, help="directory written by fit-dynamics")
     p.add_argument("--metric", required=True, help="metric checkpoint (metric.pt)")
-    p.add_argument("--policy", help="policy checkpoint; without it δu = 0")
+    p.add_argument("--policy", help="a run's policy.pt (PPO, CAC or C3M); without it δu = 0")
     p.add_argument(
         "--lam",
         type=_positive_float,

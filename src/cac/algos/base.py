@@ -101,6 +101,13 @@ class Algorithm(ABC):
         return used
 
     @classmethod
+    def reads(cls, key: str) -> bool:
+        """Whether the dotted config ``key`` (``"cac.ccm.lam"``) is one the method reads."""
+        if cls.config_sections is None or "." not in key:
+            return True
+        return any(key == s or key.startswith(s + ".") for s in cls.config_sections)
+
+    @classmethod
     def config_changes(cls, saved: dict[str, Any], wanted: TrainConfig) -> list[str]:
         """Where a run's saved ``config.json`` differs from ``wanted`` in what the method reads.
 

@@ -19,6 +19,7 @@ from cac.certificates.losses import CCMLossConfig
 from cac.control.lqr import LQRConfig
 from cac.models.mlp import check_widths
 from cac.rl.ppo import PPOConfig
+from cac.sim.rewards import REWARD_FORMS
 from cac.sim.tracking import check_seed
 from cac.systems import check_system
 
@@ -120,7 +121,7 @@ class CACConfig:
         for name, choices in (
             ("cmg_sampling", ("replace", "shuffle")),
             ("reward_metric", ("raw", "normalised")),
-            ("reward_form", ("squared", "distance")),
+            ("reward_form", REWARD_FORMS),
             ("metric_sample", ("mean", "phase")),
             ("actor_certificate_metric", ("cmg", "identity")),
         ):
@@ -148,6 +149,9 @@ class CACConfig:
             raise ValueError(f"cac.metric_weights must be positive, got {self.metric_weights}")
         if self.cmg_warmup_steps < 0:
             raise ValueError(f"cac.cmg_warmup_steps must be >= 0, got {self.cmg_warmup_steps}")
+        # The CCM terms are non-negative: a target below 0 would never end the warm-up early.
+        if not self.cmg_warmup_target >= 0:
+            raise ValueError(f"cac.cmg_warmup_target must be >= 0, got {self.cmg_warmup_target:g}")
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ from tqdm.auto import tqdm
 from cac.io import atomic_write, write_json
 from cac.models.dynamics import DynamicsModel, LearnedSystem
 from cac.models.mlp import check_widths
+from cac.rundir import read_json
 from cac.sim.references import uniform
 from cac.sim.step_rule import euler_step
 from cac.sim.tracking import TrackingEnv, check_seed
@@ -224,13 +225,13 @@ def save_dynamics(out: str | Path, config: DynamicsConfig, result: FitResult) ->
 
 def load_dynamics(directory: str | Path) -> LearnedSystem:
     """The learned system saved by :func:`save_dynamics` in ``directory``."""
-    import json
-
     directory = Path(directory)
     config_path, model_path = directory / "config.json", directory / "model.pt"
     if not config_path.is_file() or not model_path.is_file():
         raise FileNotFoundError(f"{directory} holds no dynamics model (config.json, model.pt)")
-    raw = json.loads(config_path.read_text())
+    raw = read_json(config_path)
+    if not isinstance(raw, dict):
+        raise ValueError(f"{config_path}: not a dynamics config (a JSON object)")
     raw["hidden"] = tuple(raw.get("hidden", ()))
     try:
         config = DynamicsConfig(**raw)

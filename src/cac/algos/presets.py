@@ -40,6 +40,7 @@ the Car's: 2M steps in ``quick``, 15M in ``paper``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 from cac.algos.config import TrainConfig, replace
@@ -144,6 +145,33 @@ def preset_config(
     base = TrainConfig(system=system, algo=algo, preset=name, seed=check_seed(seed))
     values = {**_overrides(name, system), **overrides}
     return replace(base, values)
+
+
+def check_read(
+    algos: Sequence[str], systems: Sequence[str], preset: str, overrides: dict[str, Any]
+) -> None:
+    """Refuse an override that changes a field none of ``algos`` reads (``--algo ppo --set
+    cac.ccm.lam=1``): the run's config would record a setting that did nothing. One that gives
+    a field its preset's value is a no-op, and passes (a config printed by ``cac config`` and
+    fed back through ``--set`` resolves to itself)."""
+    classes = [algorithm_class(a) for a in algos]
+    for key, value in overrides.items():
+        # The derived fields follow the run's own system and seed; preset_config checks them.
+        if key in DERIVED or any(cls.reads(key) for cls in classes):
+            continue
+        for system in systems:
+            preset_value = _field(preset_config(algos[0], system, preset), key)
+            if _field(preset_config(algos[0], system, preset, **{key: value}), key) != preset_value:
+                raise ValueError(
+                    f"{' or '.join(algos)} does not read {key}; --set {key}=… would change nothing"
+                )
+
+
+def _field(config: TrainConfig, key: str) -> Any:
+    value: Any = config
+    for part in key.split("."):
+        value = getattr(value, part)
+    return value
 
 
 def check_overrides(overrides: dict[str, Any]) -> None:

@@ -12,6 +12,9 @@ from cac.certificates.ccm import ClosedLoop, Residuals, ccm_residuals
 from cac.certificates.metric import MetricFn
 from cac.sim.rewards import RewardForm, metric_reward_from
 
+MAX_LAM = 1000.0
+"""The largest contraction rate λ (1/s) a config accepts."""
+
 PDForm = Literal["random", "eigen", "max", "c3m"]
 PD_FORMS = ("random", "eigen", "max", "c3m")
 
@@ -39,8 +42,10 @@ class CCMLossConfig:
     """β_M of the reward-conditioned entropy weight α(r) = β_M·e^{−r}."""
 
     def __post_init__(self) -> None:
-        if not self.lam > 0:
-            raise ValueError(f"lam must be positive, got {self.lam}")
+        # A rate beyond 1/dt for any dt ≥ 1 ms means nothing to a sampled controller, and
+        # 2λ·W overflows float32 long before λ stops being finite.
+        if not 0 < self.lam <= MAX_LAM:
+            raise ValueError(f"lam must lie in (0, {MAX_LAM:g}], got {self.lam:g}")
         for name in ("margin", "beta_M"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")

@@ -7,23 +7,33 @@ conditions are evaluated under the learned model (what training saw) and under t
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import torch
 
 from cac.certificates.metric import MetricGenerator
 from cac.certificates.statistics import condition_stats, conditions, uniform_states
+from cac.checkpoints import saved_kind
 from cac.eval.banks import make_bank
 from cac.eval.controllers import OpenLoop
 from cac.eval.harness import rollout, visited_states
-from cac.models.policy import GaussianPolicy, PolicyController
+from cac.models.c3m import C3MController, load_c3m
+from cac.models.policy import GaussianPolicy, PolicyController, load_policy
 from cac.sim.tracking import Observation
 from cac.systems.base import ControlAffineSystem
 
 
+def load_feedback_policy(path: str | Path) -> GaussianPolicy | C3MController:
+    """The feedback law saved at ``path``: a PPO or CAC actor, or a C3M controller."""
+    if saved_kind(path, "policy") == "cac-c3m":
+        return load_c3m(path)
+    return load_policy(path)
+
+
 def trajectory_states(
     system: ControlAffineSystem,
-    policy: GaussianPolicy | None,
+    policy: GaussianPolicy | C3MController | None,
     count: int,
     seed: int,
     bank_name: str = "test",
@@ -40,7 +50,7 @@ def certify(
     learned: ControlAffineSystem,
     true: ControlAffineSystem,
     cmg: MetricGenerator,
-    policy: GaussianPolicy | None = None,
+    policy: GaussianPolicy | C3MController | None = None,
     lam: float = 0.5,
     samples: int = 2048,
     seed: int = 0,

@@ -44,18 +44,23 @@ def robustness_sweep(
 ) -> dict[str, Any]:
     """Evaluate every run at every level; write robustness.{csv,md,png} to ``out``.
 
-    Raises ``ValueError`` before evaluating anything when two of ``runs`` are one run.
+    Raises ``ValueError`` before evaluating anything when two of ``runs`` are one run, when a
+    level repeats (its runs would be counted twice in a row's CI) or when one is not valid.
     """
     configs = [load_run_config(run) for run in runs]
     refuse_duplicates(zip(runs, configs, strict=True))
+    repeated = sorted({lv for lv in levels if levels.count(lv) > 1})
+    if repeated:
+        raise ValueError(f"--levels repeats {', '.join(f'{lv:g}' for lv in repeated)}")
+    specs = [_spec(vary, level, base) for level in levels]
+    perturbations = [parse_perturbation(spec) for spec in specs]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for run, config in zip(runs, configs, strict=True):
         method = run_label(config)
-        for level in levels:
-            spec = _spec(vary, level, base)
-            summary = evaluate_run(run, "test", perturbation=parse_perturbation(spec))
+        for level, spec, perturbation in zip(levels, specs, perturbations, strict=True):
+            summary = evaluate_run(run, "test", perturbation=perturbation)
             rows.append(
                 {
                     "run": str(run),

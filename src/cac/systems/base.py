@@ -93,6 +93,14 @@ class SystemSpec:
         for field in ("position_idx", "wrapped_idx"):
             if any(not 0 <= i < n for i in getattr(self, field)):
                 raise ValueError(f"{self.name}: {field} indexes outside the state")
+        # The step wraps an angle to [0, 2π) and then clips to X: other bounds would clip it.
+        for i in self.wrapped_idx:
+            lo, hi = x_lo[i], x_hi[i]
+            if not (math.isclose(lo, 0.0, abs_tol=1e-6) and math.isclose(hi, 2 * math.pi)):
+                raise ValueError(
+                    f"{self.name}: the wrapped angle {self.state_names[i]} must have x_bounds "
+                    f"[0, 2π], got [{lo:g}, {hi:g}]"
+                )
         if self.dt <= 0 or self.horizon < self.dt:
             raise ValueError(f"{self.name}: need 0 < dt <= horizon")
 

@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import pytest
@@ -553,3 +554,32 @@ def test_actor_certificate_penalty_is_the_certificate_of_the_current_policy():
         if "weight" in slot.name
     }
     assert reached == {(0, True), (1, False)}
+
+
+def test_relative_C_M_is_C_M_in_the_metric():
+    """In the metric the term is relu(max eig(W·C_M)): the rates along the generalised
+    eigenvectors, which a constant metric's scale does not change; Eq. 9's term shrinks as 1/c
+    when W grows to c·W (M = W⁻¹ shrinks)."""
+    system = Linear()
+    x = torch.zeros(4, system.n, dtype=torch.float64)
+    loop = closed_loop(system, x, x, torch.zeros(4, system.m, dtype=torch.float64)).detached()
+    config = CCMLossConfig(pd_form="max", margin=0.0, lam=2.0)
+    W0 = torch.tensor([[0.5, 0.1], [0.1, 0.2]], dtype=torch.float64)
+    terms = {}
+    for c in (1.0, 10.0):
+
+        def W_fn(x_, W=c * W0):
+            return W.expand(x_.shape[0], -1, -1)
+
+        absolute = ccm_loss(W_fn, loop, x, x, config)
+        relative = ccm_loss(W_fn, loop, x, x, dataclasses.replace(config, relative_C_M=True))
+        C_M = absolute.residuals.C_M[0]
+        rates = torch.linalg.eigvals(c * W0 @ C_M).real
+        assert float(rates.max()) > 0  # λ = 2 is faster than this open loop contracts
+        assert float(relative.parts["pd_M"]) == pytest.approx(float(rates.max()))
+        assert float(absolute.parts["pd_M"]) == pytest.approx(
+            float(torch.linalg.eigvalsh(C_M).max())
+        )
+        terms[c] = (float(absolute.parts["pd_M"]), float(relative.parts["pd_M"]))
+    assert terms[10.0][0] == pytest.approx(terms[1.0][0] / 10)
+    assert terms[10.0][1] == pytest.approx(terms[1.0][1])

@@ -40,6 +40,13 @@ class CCMLossConfig:
     shrink as C_W2 → 0 and dominates the other terms (SPEC §13.1)."""
     beta_M: float = 1e-2
     """β_M of the reward-conditioned entropy weight α(r) = β_M·e^{−r}."""
+    relative_C_M: bool = False
+    """Take C_M's term in the metric: L_PD(−LᵀC_M L − εI) with W = LLᵀ, whose eigenvalues are
+    those of W·C_M, the rates (d/dt δxᵀMδx)/(δxᵀMδx) + 2λ along the generalised eigenvectors.
+    False (Eq. 9) takes L_PD(−C_M − εI), which a metric lowers by weighing a slowly contracting
+    direction less; in the metric, an eigenvalue μ of A + BK with Re μ > −λ violates by at least
+    2(Re μ + λ) whatever constant M is (``benchmarks/results/cmg_freeze.md``). The sign of each
+    eigenvalue, so the certificate C_M ≺ 0, is the same in both (Sylvester's law of inertia)."""
 
     def __post_init__(self) -> None:
         # A rate beyond 1/dt for any dt ≥ 1 ms means nothing to a sampled controller, and
@@ -106,7 +113,8 @@ def ccm_loss(
     driftless: bool = False,
     reward_form: RewardForm = "squared",
 ) -> CCMLoss:
-    """Eq. (9): L_PD(−C_M) + L_PD(−C_W1) + Σⱼ‖C_W2ʲ‖_F + L_PD(w_ub·I − W) − α(r)·H.
+    """Eq. (9): L_PD(−C_M) + L_PD(−C_W1) + Σⱼ‖C_W2ʲ‖_F + L_PD(w_ub·I − W) − α(r)·H (C_M taken
+    in the metric with ``config.relative_C_M``).
 
     x, error δx = x − x*: (N, n). ``entropy`` H: (N,) of the CMG at x (None: no entropy term,
     as for C3M); ``M_reward``: (N, n, n) the frozen metric of the CAC reward r in α(r).
@@ -124,7 +132,11 @@ def ccm_loss(
     # The terms are drawn and summed in Eq. (9)'s order. A driftless system skips pd_W1's
     # draw, so with the random-direction forms (pd_form "random", "c3m") the later terms'
     # directions differ from those of the same generator on a system with drift.
-    parts = {"pd_M": pd(-res.C_M - config.margin * eye_n)}
+    C_M = res.C_M
+    if config.relative_C_M:
+        L = torch.linalg.cholesky(res.W)
+        C_M = L.transpose(-1, -2) @ C_M @ L
+    parts = {"pd_M": pd(-C_M - config.margin * eye_n)}
     if not driftless:
         norms = torch.linalg.matrix_norm(res.C_W2)
         parts["pd_W1"] = pd(-res.C_W1 - config.margin * eye_k)

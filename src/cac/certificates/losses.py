@@ -46,7 +46,9 @@ class CCMLossConfig:
     False (Eq. 9) takes L_PD(−C_M − εI), which a metric lowers by weighing a slowly contracting
     direction less; in the metric, an eigenvalue μ of A + BK with Re μ > −λ violates by at least
     2(Re μ + λ) whatever constant M is (``benchmarks/results/cmg_freeze.md``). The sign of each
-    eigenvalue, so the certificate C_M ≺ 0, is the same in both (Sylvester's law of inertia)."""
+    eigenvalue, so the certificate C_M ≺ 0, is the same in both (Sylvester's law of inertia).
+    Off by default: on the TurtleBot's ``paper`` preset it made the metric more anisotropic and
+    the tracking worse (validation MAUC 16.2 against 6.6 at update 1 500, 3 seeds)."""
 
     def __post_init__(self) -> None:
         # A rate beyond 1/dt for any dt ≥ 1 ms means nothing to a sampled controller, and

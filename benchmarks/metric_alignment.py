@@ -1,15 +1,15 @@
 """Is the reward's metric weak where the policy's closed loop contracts least?
 
     python benchmarks/metric_alignment.py \\
-        --runs "CAC=benchmarks/runs/paper-turtlebot-cac/runs/turtlebot/cac" \\
-        --runs "frozen=benchmarks/runs/tuning-cmg-freeze/paper-frozen/runs" \\
-        --seeds 0,1,2 --state latest --out benchmarks/results --stem metric_alignment
+        --latest "CAC=benchmarks/runs/paper-turtlebot-cac/runs/turtlebot/cac" \\
+        --best "CAC, selected=benchmarks/runs/paper-turtlebot-cac/runs/turtlebot/cac" \\
+        --seeds 0,1,2 --out benchmarks/results --stem metric_alignment
 
-Each ``LABEL=DIR`` names a folder whose ``seedK/`` subfolders are CAC run directories. With
-``--state latest`` a run is read from its ``checkpoint.pt`` (the policy and CMG of its last
-update, for a run still training), with ``--state best`` from ``policy.pt`` and ``metric.pt``
-(the selected checkpoint of a finished run). The repository keeps no ``checkpoint.pt`` of a
-finished run (``.gitignore``); ``--state latest`` on one needs it trained again by its command.
+Each ``LABEL=DIR`` names a folder whose ``seedK/`` subfolders are CAC run directories (the last
+``=`` splits). A ``--latest`` group is read from each run's ``checkpoint.pt`` (the policy and
+CMG of its last update, for a run still training), a ``--best`` group from ``policy.pt`` and
+``metric.pt`` (the selected checkpoint). The repository keeps no ``checkpoint.pt`` of a
+finished run (``.gitignore``); ``--latest`` on one needs it trained again by its command.
 The policy's mean is rolled out on the **validation** bank and, on 2 048 states it visited
 (true model):
 
@@ -21,11 +21,14 @@ The policy's mean is rolled out on the **validation** bank and, on 2 048 states 
 - the reward of those states under M̄ and under s·I (Eq. 10 in the run's reward form);
 - the closed loop's rate along each unit eigenvector v of M̄ (weakest first),
   vᵀ(A + BK)v, with A = ∂(f + Bu)/∂x and K = ∂u/∂x of the policy, median over states
-  (negative: the error contracts along v; CAC asks for ≤ −λ in the metric);
-- weak ≥ strong: the fraction of states where the closed loop contracts less along M̄'s weakest
-  direction than along its strongest.
+  (negative: the error contracts along v; where Ṁ is small, the certificate asks for about
+  −λ or faster along the eigenvectors of M);
+- weakest is slowest: the fraction of states where the closed loop contracts least (of all n
+  eigenvectors) along M̄'s weakest.
 
-Per label: the mean over seeds and each seed's row. Writes ``OUT/STEM.md`` and ``OUT/STEM.json``.
+Per label the table gives the mean over seeds; the JSON holds each seed's figures. Writes
+``OUT/STEM.md`` and ``OUT/STEM.json``. A run whose reward samples its metric
+(``cac.metric_sample = "phase"``) is refused: the sampled field is not saved with a run.
 """
 
 from __future__ import annotations
@@ -40,9 +43,11 @@ import torch
 
 from cac.algos.cac import CACAlgorithm
 from cac.algos.config import TrainConfig, from_dict
+from cac.algos.loop import load_checkpoint
 from cac.algos.registry import algorithm_class
 from cac.certificates.ccm import closed_loop
 from cac.certificates.metric import load_metric
+from cac.checkpoints import load_payload
 from cac.eval.banks import make_bank
 from cac.eval.harness import evaluate, visited_states
 from cac.models.policy import PolicyController, load_policy
@@ -53,19 +58,23 @@ from cac.sim.rewards import metric_reward_from
 from cac.systems import make_system
 
 STATES = 2048
+"""Visited validation states every figure is taken on."""
 
 
-def load_cac(run: RunPaths, state: str) -> tuple[CACAlgorithm, int | None]:
+def load_cac(run: RunPaths, state: str) -> tuple[CACAlgorithm, int]:
     """The run's CAC algorithm holding its latest (checkpoint) or selected (best) policy and
-    CMG, and the PPO update it is at (None for ``best``)."""
+    CMG, and the PPO update they are of."""
     if state == "latest":
-        payload = torch.load(run.checkpoint, weights_only=True)
+        payload = load_checkpoint(run.checkpoint)
         config = from_dict(TrainConfig, payload["config"])
     else:
         config = load_run_config(run.root)
     if config.algo != "cac":
         raise ValueError(f"{run.root} is a {config.algo} run; this measures CAC runs")
+    if config.cac.metric_sample != "mean":
+        raise ValueError(f"{run.root} samples its reward's metric; only the CMG's mean is saved")
     system = make_system(config.system)
+    # Nothing here draws from them; the algorithm's constructor needs its streams.
     generators = {k: torch.Generator().manual_seed(0) for k in ("actions", "ppo", "cmg")}
     algo = cast(CACAlgorithm, algorithm_class("cac")(config, system, generators))
     if state == "latest":
@@ -73,7 +82,7 @@ def load_cac(run: RunPaths, state: str) -> tuple[CACAlgorithm, int | None]:
         return algo, int(payload["run"]["iteration"])
     algo.policy.load_state_dict(load_policy(run.policy).state_dict())
     algo.cmg.load_state_dict(load_metric(run.metric).state_dict())
-    return algo, None
+    return algo, int(load_payload(run.policy, "cac-policy", "policy")["extra"]["iteration"])
 
 
 def measure(run: RunPaths, state: str) -> dict[str, Any]:
@@ -96,6 +105,7 @@ def measure(run: RunPaths, state: str) -> dict[str, Any]:
     form = c.reward_form
     return {
         "run": str(run.root),
+        "state": state,
         "iteration": iteration,
         "validation_mauc": result.mauc_mean,
         "q": float(weighted.sum() / (c.metric_scale * e2).sum()),
@@ -103,55 +113,60 @@ def measure(run: RunPaths, state: str) -> dict[str, Any]:
         "reward_metric": float(metric_reward_from(error, M, form).mean()),
         "reward_fixed": float(metric_reward_from(error, fixed, form).mean()),
         "rate_along_eigvec": rate.median(0).values.tolist(),
-        "weak_ge_strong": float((rate[:, 0] >= rate[:, -1]).float().mean()),
+        "weakest_is_slowest": float((rate[:, 0] >= rate.max(-1).values).float().mean()),
         "lam": c.ccm.lam,
     }
 
 
 def _row(label: str, rows: list[dict[str, Any]]) -> str:
+    """One table row: the seeds' mean of each figure."""
+
     def mean(key: str) -> float:
         return sum(r[key] for r in rows) / len(rows)
 
     rates = [sum(r["rate_along_eigvec"][k] for r in rows) / len(rows) for k in (0, -1)]
-    at = sorted({r["iteration"] for r in rows if r["iteration"] is not None})
+    at = sorted({r["iteration"] for r in rows})
     return (
-        f"| {label} | {len(rows)} | {', '.join(map(str, at)) or 'best'} | "
+        f"| {label} | {len(rows)} | {rows[0]['state']} | {', '.join(map(str, at))} | "
         f"{mean('validation_mauc'):.2f} | {mean('q'):.2f} | {mean('condition'):.1f} | "
         f"{mean('reward_metric'):.3f} | "
         f"{mean('reward_fixed'):.3f} | {rates[0]:.2f} | {rates[1]:.2f} | "
-        f"{100 * mean('weak_ge_strong'):.0f}% |"
+        f"{100 * mean('weakest_is_slowest'):.0f}% |"
     )
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument(
-        "--runs", action="append", required=True, metavar="LABEL=DIR", help="the last = splits"
-    )
+    for state in ("latest", "best"):
+        parser.add_argument(f"--{state}", action="append", default=[], metavar="LABEL=DIR")
     parser.add_argument("--seeds", default="0,1,2", help="seeds, comma-separated")
-    parser.add_argument("--state", choices=("latest", "best"), default="latest")
     parser.add_argument("--title", default="Where the reward's metric is weak")
     parser.add_argument("--out", default="benchmarks/results", help="folder of OUT/STEM.md")
     parser.add_argument("--stem", required=True, help="file name of the .md and .json")
     args = parser.parse_args(argv)
+    if not args.latest and not args.best:
+        parser.error("name runs with --latest LABEL=DIR or --best LABEL=DIR")
     try:
         seeds = [int(v) for v in args.seeds.split(",")]
     except ValueError:
         parser.error("--seeds takes integers separated by commas")
+    # One thread per process, as for the training runs it is measured beside.
     torch.set_num_threads(1)
     groups: dict[str, list[dict[str, Any]]] = {}
-    for spec in args.runs:
-        label, sep, folder = spec.rpartition("=")
-        if not sep or not label or not folder:
-            parser.error(f"--runs takes LABEL=DIR, got {spec!r}")
-        groups[label] = [measure(RunPaths.of(Path(folder) / f"seed{s}"), args.state) for s in seeds]
+    for state, specs in (("latest", args.latest), ("best", args.best)):
+        for spec in specs:
+            label, sep, folder = spec.rpartition("=")
+            if not sep or not label or not folder:
+                parser.error(f"--{state} takes LABEL=DIR, got {spec!r}")
+            runs = [RunPaths.of(Path(folder) / f"seed{s}") for s in seeds]
+            groups[label] = [measure(run, state) for run in runs]
     table = [
-        f"Mean over seeds {args.seeds} ({args.state} state of each run); 2 048 visited "
-        "validation-bank states, true model.",
+        f"Mean over seeds {args.seeds}; state: the run's latest checkpoint or its selected one "
+        "(best); 2 048 visited validation-bank states, true model.",
         "",
-        "| runs | seeds | update | validation MAUC | q | cond M̄ | reward (M̄) "
-        "| reward (s·I) | rate along weakest v | rate along strongest v | weak ≥ strong |",
-        "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| runs | seeds | state | update | validation MAUC | q | cond M̄ | reward (M̄) "
+        "| reward (s·I) | rate along weakest v | rate along strongest v | weakest is slowest |",
+        "|---|---:|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
         *(_row(label, rows) for label, rows in groups.items()),
     ]
     command = shlex.join(["python", "benchmarks/metric_alignment.py", *sys.argv[1:]])

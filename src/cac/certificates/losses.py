@@ -48,7 +48,7 @@ class CCMLossConfig:
     2(Re μ + λ) whatever constant M is (``benchmarks/results/cmg_freeze.md``). The sign of each
     eigenvalue, so the certificate C_M ≺ 0, is the same in both (Sylvester's law of inertia).
     Off by default: on the TurtleBot's ``paper`` preset it made the metric more anisotropic and
-    the tracking worse (validation MAUC 16.2 against 6.6 at update 1 500, 3 seeds)."""
+    the tracking worse (validation MAUC 16.6 against 6.6 at update 1 500, 3 seeds)."""
 
     def __post_init__(self) -> None:
         # A rate beyond 1/dt for any dt ≥ 1 ms means nothing to a sampled controller, and

@@ -53,7 +53,7 @@ from cac.eval.harness import evaluate, visited_states
 from cac.models.policy import PolicyController, load_policy
 from cac.rundir import RunPaths
 from cac.runs import load_run_config
-from cac.runtime import machine_info, write_report
+from cac.runtime import labelled_path, machine_info, write_report
 from cac.sim.rewards import metric_reward_from
 from cac.systems import make_system
 
@@ -138,7 +138,9 @@ def _row(label: str, rows: list[dict[str, Any]]) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     for state in ("latest", "best"):
-        parser.add_argument(f"--{state}", action="append", default=[], metavar="LABEL=DIR")
+        parser.add_argument(
+            f"--{state}", action="append", default=[], type=labelled_path, metavar="LABEL=DIR"
+        )
     parser.add_argument("--seeds", default="0,1,2", help="seeds, comma-separated")
     parser.add_argument("--title", default="Where the reward's metric is weak")
     parser.add_argument("--out", default="benchmarks/results", help="folder of OUT/STEM.md")
@@ -154,11 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     groups: dict[str, list[dict[str, Any]]] = {}
     for state, specs in (("latest", args.latest), ("best", args.best)):
-        for spec in specs:
-            label, sep, folder = spec.rpartition("=")
-            if not sep or not label or not folder:
-                parser.error(f"--{state} takes LABEL=DIR, got {spec!r}")
-            runs = [RunPaths.of(Path(folder) / f"seed{s}") for s in seeds]
+        for label, folder in specs:
+            runs = [RunPaths.of(folder / f"seed{s}") for s in seeds]
             groups[label] = [measure(run, state) for run in runs]
     table = [
         f"Mean over seeds {args.seeds}; state: the run's latest checkpoint or its selected one "

@@ -28,7 +28,7 @@ import torch
 
 from cac.eval.metrics import mean_ci95
 from cac.runs import RunRecord, find_runs
-from cac.runtime import machine_info, write_report
+from cac.runtime import labelled_path, machine_info, write_report
 
 STATES = 2048
 
@@ -105,7 +105,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--system", required=True)
     parser.add_argument(
-        "--runs", action="append", required=True, help="LABEL=DIR, a sweep or study directory"
+        "--runs",
+        action="append",
+        required=True,
+        type=labelled_path,
+        metavar="LABEL=DIR",
+        help="a sweep or study directory",
     )
     parser.add_argument("--out", default="benchmarks/results")
     args = parser.parse_args(argv)
@@ -113,10 +118,7 @@ def main(argv: list[str] | None = None) -> int:
 
     names = make_system(args.system).spec.state_names
     rows = []
-    for spec in args.runs:
-        label, _, root = spec.partition("=")
-        if not root:
-            parser.error(f"--runs wants LABEL=DIR, got {spec!r}")
+    for label, root in args.runs:
         records, _ = find_runs(root)
         cells: dict[str, list[dict[str, Any]]] = {}
         for record in records:

@@ -27,7 +27,7 @@ import pandas as pd
 
 from cac.eval.metrics import mean_ci95
 from cac.rundir import RunPaths, read_json
-from cac.runtime import machine_info, write_report
+from cac.runtime import labelled_path, machine_info, write_report
 
 
 def _cell(values: list[float]) -> str:
@@ -57,7 +57,9 @@ def group_curve(folder: Path, seeds: list[int], iterations: list[int]) -> dict[s
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--runs", action="append", required=True, metavar="LABEL=DIR")
+    parser.add_argument(
+        "--runs", action="append", required=True, type=labelled_path, metavar="LABEL=DIR"
+    )
     parser.add_argument("--iterations", required=True, help="PPO updates, comma-separated")
     parser.add_argument("--seeds", default="0,1,2", help="seeds, comma-separated")
     parser.add_argument("--title", default="Validation MAUC against PPO updates")
@@ -70,11 +72,8 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError:
         parser.error("--iterations and --seeds take integers separated by commas")
     groups: dict[str, dict[str, Any]] = {}
-    for spec in args.runs:
-        label, sep, folder = spec.partition("=")
-        if not sep or not label or not folder:
-            parser.error(f"--runs takes LABEL=DIR, got {spec!r}")
-        groups[label] = group_curve(Path(folder), seeds, iterations)
+    for label, folder in args.runs:
+        groups[label] = group_curve(folder, seeds, iterations)
     table = [
         f"Validation MAUC (mean ± 95% CI over seeds {args.seeds}) at each PPO update; test MAUC"
         " of the finished runs.",

@@ -1,6 +1,8 @@
+import argparse
 import os
 import stat
 import tempfile
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -8,6 +10,7 @@ import pytest
 
 import cac.io
 from cac.io import CsvLog, atomic_write, current_umask, write_json, write_text
+from cac.runtime import labelled_path
 
 
 @pytest.fixture
@@ -106,3 +109,11 @@ def test_atomic_write_reaches_the_disk_before_the_rename(tmp_path, monkeypatch):
     write_text(tmp_path / "a.txt", "new")
     assert events == [("fsync", False), ("replace", None), ("fsync", True)]
     assert (tmp_path / "a.txt").read_text() == "new"
+
+
+def test_labelled_path_splits_at_the_last_equals_sign():
+    assert labelled_path("CAC=runs/cac") == ("CAC", Path("runs/cac"))
+    assert labelled_path("β=0.5=runs/blend") == ("β=0.5", Path("runs/blend"))
+    for bad in ("runs/cac", "=runs/cac", "CAC="):
+        with pytest.raises(argparse.ArgumentTypeError, match="LABEL=DIR"):
+            labelled_path(bad)

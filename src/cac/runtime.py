@@ -57,6 +57,17 @@ def machine_info(command: str) -> dict[str, object]:
     }
 
 
+def labelled_path(spec: str) -> tuple[str, Path]:
+    """``LABEL=DIR`` as ``(LABEL, Path(DIR))``, an argparse ``type`` for benchmarks that compare
+    named run folders. The last ``=`` splits, so a label may hold one (``β=0.5=runs/blend``)."""
+    import argparse
+
+    label, sep, folder = spec.rpartition("=")
+    if not sep or not label or not folder:
+        raise argparse.ArgumentTypeError(f"takes LABEL=DIR, got {spec!r}")
+    return label, Path(folder)
+
+
 def write_report(
     out: Path, stem: str, title: str, table: list[str], machine: dict, rows: list
 ) -> str:

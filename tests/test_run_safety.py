@@ -141,6 +141,7 @@ def test_set_of_a_named_field_is_a_clear_error(tmp_path, capsys, flag, message):
     [
         ("ppo", "cac.metric_weights=[1,2,3,4]", "ppo does not read cac.metric_weights"),
         ("cac", "c3m.ccm.lam=0.3", "cac does not read c3m.ccm.lam"),
+        ("cac", "cac.metric_weights=[1,2,3,4]", "cac does not read cac.metric_weights"),
         ("lqr", "ppo.epochs=3", "lqr does not read ppo.epochs"),
     ],
 )

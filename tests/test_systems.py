@@ -15,7 +15,7 @@ from cac.systems import (
     make_system,
 )
 from cac.systems.derivatives import batched_jacobian
-from cac.systems.neural_lander import FA_COEFFS
+from cac.systems.neural_lander import FA_COEFFS, FA_FEATURES
 from tests.conftest import random_states
 
 G = 9.81
@@ -140,6 +140,13 @@ def _fa_by_hand(z, vx, vy, vz):
         vx * vz,
         vy * vz,
     ]
+    # FA_FEATURES names these features; read as formulas, the names give the same numbers.
+    scope = {"exp": math.exp, "z": z, "v_x": vx, "v_y": vy, "v_z": vz}
+    named = [
+        eval(name.replace("^", "**").replace(" ", "*"), {"__builtins__": {}}, scope)
+        for name in FA_FEATURES
+    ]
+    assert named == pytest.approx(phi)
     return [sum(p * row[axis] for p, row in zip(phi, FA_COEFFS, strict=True)) for axis in range(3)]
 
 

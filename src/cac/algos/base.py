@@ -65,6 +65,10 @@ class Algorithm(ABC):
     ``("ppo", "cac.dynamics")``), besides the top-level scalars; None for all of them. A run
     is another run's config only where these differ, so a change to CAC's defaults leaves
     PPO's runs resumable and current."""
+    config_unread: ClassVar[tuple[str, ...]] = ()
+    """Dotted fields inside :attr:`config_sections` the method still does not read (CAC's
+    ``cac.metric_weights`` belongs to ``cac-fixed-metric``): ``--set`` refuses to change them
+    and a run's config is compared without them."""
 
     def __init__(
         self, config: TrainConfig, system: ControlAffineSystem, generators: Generators
@@ -98,14 +102,26 @@ class Algorithm(ABC):
                 target = target.setdefault(key, {})
             if last in source:
                 target[last] = source[last]
+        for field in cls.config_unread:
+            *parents, last = field.split(".")
+            target = used
+            for key in parents:
+                # A copy: the section may be the caller's own dict, taken whole above.
+                target[key] = dict(target.get(key, {}))
+                target = target[key]
+            target.pop(last, None)
         return used
 
     @classmethod
     def reads(cls, key: str) -> bool:
         """Whether the dotted config ``key`` (``"cac.ccm.lam"``) is one the method reads."""
-        if cls.config_sections is None or "." not in key:
+        if "." not in key:
             return True
-        return any(key == s or key.startswith(s + ".") for s in cls.config_sections)
+        if any(key == s or key.startswith(s + ".") for s in cls.config_unread):
+            return False
+        return cls.config_sections is None or any(
+            key == s or key.startswith(s + ".") for s in cls.config_sections
+        )
 
     @classmethod
     def config_changes(cls, saved: dict[str, Any], wanted: TrainConfig) -> list[str]:

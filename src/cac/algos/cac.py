@@ -84,6 +84,7 @@ class CACAlgorithm(PPOAlgorithm):
 
     fits_dynamics = True
     config_sections = ("ppo", "cac")
+    config_unread = ("cac.metric_weights",)
 
     def __init__(
         self, config: TrainConfig, system: ControlAffineSystem, generators: Generators

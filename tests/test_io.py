@@ -2,7 +2,6 @@ import argparse
 import os
 import stat
 import tempfile
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -111,9 +110,13 @@ def test_atomic_write_reaches_the_disk_before_the_rename(tmp_path, monkeypatch):
     assert (tmp_path / "a.txt").read_text() == "new"
 
 
-def test_labelled_path_splits_at_the_last_equals_sign():
-    assert labelled_path("CAC=runs/cac") == ("CAC", Path("runs/cac"))
-    assert labelled_path("β=0.5=runs/blend") == ("β=0.5", Path("runs/blend"))
-    for bad in ("runs/cac", "=runs/cac", "CAC="):
+def test_labelled_path_splits_at_the_last_equals_sign(tmp_path):
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    assert labelled_path(f"CAC={runs}") == ("CAC", runs)
+    assert labelled_path(f"β=0.5={runs}") == ("β=0.5", runs)
+    for bad in (str(runs), f"={runs}", "CAC="):
         with pytest.raises(argparse.ArgumentTypeError, match="LABEL=DIR"):
             labelled_path(bad)
+    with pytest.raises(argparse.ArgumentTypeError, match="is not a folder"):
+        labelled_path(f"CAC={tmp_path / 'lam=0.3'}")

@@ -157,6 +157,15 @@ def test_a_setting_the_method_never_reads_is_refused(tmp_path, capsys, algo, fla
     assert message in capsys.readouterr().err
 
 
+def test_a_no_op_setting_of_a_field_the_method_does_not_read_passes():
+    from cac.algos.presets import check_read
+
+    # A config printed by `cac config` and fed back through --set resolves to itself.
+    check_read(["cac"], ["car"], "quick", {"cac.metric_weights": []})
+    with pytest.raises(ValueError, match=r"cac does not read cac\.metric_weights"):
+        check_read(["cac"], ["car"], "quick", {"cac.metric_weights": [1, 2, 3, 4]})
+
+
 @pytest.mark.parametrize(
     ("flag", "message"),
     [

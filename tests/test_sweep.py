@@ -1,3 +1,4 @@
+import copy
 import json
 import signal
 import subprocess
@@ -488,7 +489,9 @@ def test_used_config_keeps_the_scalars_and_the_named_sections():
     assert set(used["cac"]) == {"dynamics"} and used["lqr"] == data["lqr"]
     # cac.metric_weights is cac-fixed-metric's, inside the section CAC reads.
     unread = {k: v for k, v in data["cac"].items() if k != "metric_weights"}
+    before = copy.deepcopy(data)
     assert algorithm_class("cac").used_config(data)["cac"] == unread
+    assert data == before  # the caller's dict keeps the field
     fixed = algorithm_class("cac-fixed-metric").used_config(data)["cac"]
     assert fixed == {"metric_scale": 5.0, "metric_weights": [], "reward_form": "squared"}
 

@@ -59,12 +59,15 @@ def machine_info(command: str) -> dict[str, object]:
 
 def labelled_path(spec: str) -> tuple[str, Path]:
     """``LABEL=DIR`` as ``(LABEL, Path(DIR))``, an argparse ``type`` for benchmarks that compare
-    named run folders. The last ``=`` splits, so a label may hold one (``β=0.5=runs/blend``)."""
+    named run folders. The last ``=`` splits, so a label may hold one (``β=0.5=runs/blend``);
+    DIR must be an existing folder, which also catches a folder name with ``=`` in it."""
     import argparse
 
     label, sep, folder = spec.rpartition("=")
     if not sep or not label or not folder:
         raise argparse.ArgumentTypeError(f"takes LABEL=DIR, got {spec!r}")
+    if not Path(folder).is_dir():
+        raise argparse.ArgumentTypeError(f"{folder!r} (from {spec!r}) is not a folder")
     return label, Path(folder)
 
 

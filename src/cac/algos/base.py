@@ -92,9 +92,10 @@ class Algorithm(ABC):
     def used_config(cls, data: dict[str, Any]) -> dict[str, Any]:
         """The part of a config dict (:func:`~cac.algos.config.to_dict`) the method reads."""
         if cls.config_sections is None:
-            return data
-        used = {k: v for k, v in data.items() if not isinstance(v, dict)}
-        for section in cls.config_sections:
+            used = dict(data)
+        else:
+            used = {k: v for k, v in data.items() if not isinstance(v, dict)}
+        for section in cls.config_sections or ():
             *parents, last = section.split(".")
             source, target = data, used
             for key in parents:

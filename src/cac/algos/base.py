@@ -55,6 +55,11 @@ def check_trained_for(path: Path, system: str, config: TrainConfig) -> None:
         )
 
 
+def _under(key: str, sections: tuple[str, ...]) -> bool:
+    """Whether the dotted ``key`` is one of ``sections`` or lies inside one of them."""
+    return any(key == s or key.startswith(s + ".") for s in sections)
+
+
 class Algorithm(ABC):
     """A training method; one instance per run, built by the loop with the run's system."""
 
@@ -118,11 +123,9 @@ class Algorithm(ABC):
         """Whether the dotted config ``key`` (``"cac.ccm.lam"``) is one the method reads."""
         if "." not in key:
             return True
-        if any(key == s or key.startswith(s + ".") for s in cls.config_unread):
+        if _under(key, cls.config_unread):
             return False
-        return cls.config_sections is None or any(
-            key == s or key.startswith(s + ".") for s in cls.config_sections
-        )
+        return cls.config_sections is None or _under(key, cls.config_sections)
 
     @classmethod
     def config_changes(cls, saved: dict[str, Any], wanted: TrainConfig) -> list[str]:

@@ -476,3 +476,39 @@ def test_progress_shows_the_latest_validation_of_every_seed():
     post = _postfix([trainer(rows, 2.0), trainer([{"validation_mauc": 1.0}, {}], 1.0)])
     assert post == {"steps/s": "1e+03", "val MAUC": "1.500", "best": "1.500"}
     assert "val MAUC" not in _postfix([trainer(rows, 2.0), trainer([{}, {}], float("inf"))])
+
+
+def test_true_model_ablation_fits_nothing_and_resumes_exactly(tmp_path, capsys):
+    """cac.model = true: the CMG sees the true system; no data steps, no dynamics/, and the
+    run resumes to the same numbers; a method that does not read the field refuses it."""
+    from cac.algos.registry import algorithm_class
+
+    options = {"cac.model": "true"}
+    trainer = _train(tmp_path, "whole", **options)
+    assert trainer.algorithm.model() is trainer.system
+    summary = trainer.train()
+    run = tmp_path / "whole"
+    assert not (run / "dynamics").exists()
+    metrics = pd.read_csv(run / "metrics.csv")
+    assert summary["env_steps"] == len(metrics) * 16 * 16
+    assert summary["cmg_steps"] > 0
+    part = _train(tmp_path, "part", **options)
+    part.train(max_updates=4)
+    config = preset_config("cac", "car", "smoke", seed=1, **options)
+    resumed = Trainer(config, tmp_path / "part", resume=True, progress=False, log=lambda m: None)
+    assert resumed.algorithm.model() is resumed.system
+    resumed.train()
+    pd.testing.assert_frame_equal(_metrics(run), _metrics(tmp_path / "part"))
+    # The learned model's run differs: same seed, a fitted model and its data steps.
+    learned = _train(tmp_path, "learned").train()
+    assert learned["env_steps"] > summary["env_steps"]
+    # Certified without --dynamics: the true system stands in for the model.
+    argv = ["certify", "--metric", str(run / "metric.pt"), "--samples", "16", "--json"]
+    assert main(argv) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["dynamics"] == "true system"
+    assert report["uniform"]["learned"] == report["uniform"]["true"]
+    for algo in ("c3m", "lqr", "ppo"):
+        assert not algorithm_class(algo).reads("cac.model")
+        assert not algorithm_class(algo).uses_true_model(config)
+    assert algorithm_class("c3m").fits_model(config)

@@ -187,8 +187,10 @@ def cmd_certify(args: argparse.Namespace) -> int:
     from cac.io import write_json
     from cac.systems import make_system, system_name
 
-    learned = load_dynamics(args.dynamics)
     cmg = load_metric(args.metric)
+    learned = (
+        make_system(cmg.config.system) if args.dynamics is None else load_dynamics(args.dynamics)
+    )
     policy = None if args.policy is None else load_feedback_policy(args.policy)
     # A policy names its system as the run does (module:Class for a user's own robot).
     policy_system = None if policy is None else system_name(policy.config.system)
@@ -199,7 +201,11 @@ def cmd_certify(args: argparse.Namespace) -> int:
         )
     lam = args.lam if args.lam is not None else _metric_lam(Path(args.metric))
     report = certify(learned, make_system(learned.name), cmg, policy, lam, args.samples, args.seed)
-    report.update(dynamics=str(args.dynamics), metric=str(args.metric), policy=args.policy)
+    report.update(
+        dynamics="true system" if args.dynamics is None else str(args.dynamics),
+        metric=str(args.metric),
+        policy=args.policy,
+    )
     if args.out:
         write_json(Path(args.out), report)
     if args.json:
@@ -703,7 +709,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_fit_dynamics)
 
     p = sub.add_parser("certify", help="check the CCM conditions of a metric on held-out states")
-    p.add_argument("--dynamics", required=True, help="directory written by fit-dynamics")
+    p.add_argument(
+        "--dynamics",
+        help="directory written by fit-dynamics (a run's dynamics/); without it the metric's "
+        "own system stands in for the learned model (a run with cac.model = true)",
+    )
     p.add_argument("--metric", required=True, help="metric checkpoint (metric.pt)")
     p.add_argument("--policy", help="a run's policy.pt (PPO, CAC or C3M); without it δu = 0")
     p.add_argument(

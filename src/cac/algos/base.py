@@ -11,7 +11,8 @@ Two kinds exist:
 - :class:`FittedAlgorithm` (LQR, SD-LQR): nothing trained on rollouts; models are fitted once.
 
 Both see the learned dynamics model when ``fits_dynamics`` is set; its simulated data is part
-of the run's budget.
+of the run's budget. A method that reads ``cac.model`` may be given the true system instead
+(an ablation of the model's error).
 """
 
 from __future__ import annotations
@@ -79,19 +80,33 @@ class Algorithm(ABC):
         self, config: TrainConfig, system: ControlAffineSystem, generators: Generators
     ) -> None:
         self.config, self.system, self.generators = config, system, generators
-        self.learned: LearnedSystem | None = None
+        self.learned: ControlAffineSystem | None = None
 
-    def attach_model(self, learned: LearnedSystem) -> None:
-        """Receive the frozen learned model (after the fit, or on resume from ``dynamics/``)."""
-        for p in learned.model.parameters():
-            p.requires_grad_(False)
+    def attach_model(self, learned: ControlAffineSystem) -> None:
+        """Receive the frozen learned model (after the fit, or on resume from ``dynamics/``),
+        or the true system where :meth:`uses_true_model`."""
+        if isinstance(learned, LearnedSystem):
+            for p in learned.model.parameters():
+                p.requires_grad_(False)
         self.learned = learned
 
-    def model(self) -> LearnedSystem:
-        """The learned model; an error for an algorithm that never fitted one."""
+    def model(self) -> ControlAffineSystem:
+        """The model of the dynamics the method plans with (learned, or the true system where
+        :meth:`uses_true_model`); an error for an algorithm that has none attached."""
         if self.learned is None:
             raise RuntimeError(f"{type(self).__name__} has no learned model attached")
         return self.learned
+
+    @classmethod
+    def uses_true_model(cls, config: TrainConfig) -> bool:
+        """Whether a run of ``config`` gives the method the true system in place of a learned
+        model (``cac.model = "true"``, for a method that reads it)."""
+        return cls.fits_dynamics and cls.reads("cac.model") and config.cac.model == "true"
+
+    @classmethod
+    def fits_model(cls, config: TrainConfig) -> bool:
+        """Whether a run of ``config`` fits the learned model (and spends its data steps)."""
+        return cls.fits_dynamics and not cls.uses_true_model(config)
 
     @classmethod
     def used_config(cls, data: dict[str, Any]) -> dict[str, Any]:

@@ -209,7 +209,7 @@ class Trainer:
         cls = algorithm_class(config.algo)
         if not issubclass(cls, RolloutAlgorithm):
             raise ValueError(f"{config.algo} is not trained on rollouts; use cac.algos.train")
-        check_budget(config, cls.fits_dynamics)
+        check_budget(config, cls.fits_model(config))
         self.config, self.run, self.progress, self.log = config, RunPaths.of(out), progress, log
         self.on_progress = on_progress
         seeds = streams(config.seed)
@@ -243,8 +243,10 @@ class Trainer:
                 f"({self.state.env_steps} env-steps)"
             )
         else:
-            if cls.fits_dynamics:
+            if cls.fits_model(self.config):
                 self._pretrain_dynamics()
+            elif cls.uses_true_model(self.config):
+                self.algorithm.attach_model(self.system)
             self.env.reset(seeds["env"])
 
     def close(self) -> None:
@@ -397,8 +399,10 @@ class Trainer:
                 g.set_state(payload["generators"][name])
         except (KeyError, RuntimeError, ValueError) as e:
             raise ValueError(f"{path} does not match this run ({e})") from None
-        if self.algorithm.fits_dynamics:
+        if self.algorithm.fits_model(self.config):
             self.algorithm.attach_model(load_dynamics(self.run.dynamics))
+        elif self.algorithm.uses_true_model(self.config):
+            self.algorithm.attach_model(self.system)
 
     def finish(self) -> dict[str, Any]:
         """Evaluate the best policy on the test bank; write test/ and summary.json."""
@@ -581,7 +585,7 @@ def fit_run(
     cls = algorithm_class(config.algo)
     if not issubclass(cls, FittedAlgorithm):
         raise ValueError(f"{config.algo} is trained on rollouts; use cac.algos.train")
-    check_budget(config, cls.fits_dynamics, rollouts=False)
+    check_budget(config, cls.fits_model(config), rollouts=False)
     run = RunPaths.of(out)
     system = make_system(config.system)
     algorithm = cls(config, system, {})
@@ -590,7 +594,7 @@ def fit_run(
         start = time.perf_counter()
         fit, steps = None, 0
         with num_threads(config.threads):
-            if cls.fits_dynamics:
+            if cls.fits_model(config):
                 fit, learned, steps, _ = fit_model(config, progress)
                 save_dynamics(run.dynamics, config.cac.dynamics, fit)
                 log(f"dynamics: held-out MSE {fit.metrics['heldout_mse']:.3g}")

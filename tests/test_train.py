@@ -479,11 +479,11 @@ def test_progress_shows_the_latest_validation_of_every_seed():
 
 
 def test_true_model_ablation_fits_nothing_and_resumes_exactly(tmp_path, capsys):
-    """cac.model = true: the CMG sees the true system; no data steps, no dynamics/, and the
+    """cac.true_model: the CMG sees the true system; no data steps, no dynamics/, and the
     run resumes to the same numbers; a method that does not read the field refuses it."""
     from cac.algos.registry import algorithm_class
 
-    options = {"cac.model": "true"}
+    options = {"cac.true_model": True}
     trainer = _train(tmp_path, "whole", **options)
     assert trainer.algorithm.model() is trainer.system
     summary = trainer.train()
@@ -509,6 +509,6 @@ def test_true_model_ablation_fits_nothing_and_resumes_exactly(tmp_path, capsys):
     assert report["dynamics"] == "true system"
     assert report["uniform"]["learned"] == report["uniform"]["true"]
     for algo in ("c3m", "lqr", "ppo"):
-        assert not algorithm_class(algo).reads("cac.model")
+        assert not algorithm_class(algo).reads("cac.true_model")
         assert not algorithm_class(algo).uses_true_model(config)
     assert algorithm_class("c3m").fits_model(config)

@@ -712,7 +712,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--dynamics",
         help="directory written by fit-dynamics (a run's dynamics/); without it the metric's "
-        "own system stands in for the learned model (a run with cac.model = true)",
+        "own system stands in for the learned model (a run with cac.true_model)",
     )
     p.add_argument("--metric", required=True, help="metric checkpoint (metric.pt)")
     p.add_argument("--policy", help="a run's policy.pt (PPO, CAC or C3M); without it δu = 0")

@@ -11,7 +11,7 @@ Two kinds exist:
 - :class:`FittedAlgorithm` (LQR, SD-LQR): nothing trained on rollouts; models are fitted once.
 
 Both see the learned dynamics model when ``fits_dynamics`` is set; its simulated data is part
-of the run's budget. A method that reads ``cac.model`` may be given the true system instead
+of the run's budget. A method that reads ``cac.true_model`` may be given the true system instead
 (an ablation of the model's error).
 """
 
@@ -100,8 +100,8 @@ class Algorithm(ABC):
     @classmethod
     def uses_true_model(cls, config: TrainConfig) -> bool:
         """Whether a run of ``config`` gives the method the true system in place of a learned
-        model (``cac.model = "true"``, for a method that reads it)."""
-        return cls.fits_dynamics and cls.reads("cac.model") and config.cac.model == "true"
+        model (``cac.true_model``, for a method that reads it)."""
+        return cls.fits_dynamics and cls.reads("cac.true_model") and config.cac.true_model
 
     @classmethod
     def fits_model(cls, config: TrainConfig) -> bool:

@@ -37,11 +37,11 @@ class CACConfig:
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
     """The model pre-training; its simulated steps count toward the run's budget. Its system
     and seed are always those of the run."""
-    model: str = "learned"
-    """The f and B the CMG, its certificate and the actor's certificate penalty see: the model
-    fitted to simulator data (``"learned"``, Algorithm 1) or, as an ablation of that model's
-    error, the true system's (``"true"``: no model is fitted, no data steps are spent and the
-    run has no ``dynamics/``)."""
+    true_model: bool = False
+    """Give the CMG, its certificate and the actor's certificate penalty the true system's f
+    and B in place of the model fitted to simulator data (Algorithm 1): an ablation of that
+    model's error. No model is fitted, no data steps are spent and the run has no
+    ``dynamics/``."""
     cmg_lr: float = 1e-3
     """Adam learning rate of the CMG (the metric generator)."""
     cmg_batch: int = 1024
@@ -129,7 +129,6 @@ class CACConfig:
             ("reward_form", REWARD_FORMS),
             ("metric_sample", ("mean", "phase")),
             ("actor_certificate_metric", ("cmg", "identity")),
-            ("model", ("learned", "true")),
         ):
             if getattr(self, name) not in choices:
                 raise ValueError(

@@ -1,0 +1,156 @@
+"""What the learned model's error costs CAC: the same CAC given the true system's f and B.
+
+    python benchmarks/true_model.py --systems pvtol --seeds 3 [--report-only]
+
+Trains (resumably, ``benchmarks/runs/true-model/``) CAC of the ``quick`` preset with
+``cac.true_model``: the CMG, its certificate and the actor's certificate penalty see the true
+dynamics, no model is fitted and no data steps are spent. Each seed is paired with the same
+seed of issue 12's CAC (``benchmarks/runs/contraction/``, the learned model): test MAUC, and
+the certificate of ``cac certify`` on 1 024 states the policy visited on the test bank, under
+the true model, at the run's λ (the same states and seed as ``contraction.py``). Writes
+``benchmarks/results/true_model.{md,json}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cac.eval.metrics import mean_ci95
+from cac.experiments.sweep import check_existing, finished_record, plan, run_sweep
+from cac.rundir import RunPaths
+from cac.runtime import machine_info, write_report
+
+STATES = 1024
+KEYS = ("C_M_negative_fraction", "C_M_attainable_fraction", "closed_loop_contracting_fraction")
+
+
+def certificate(out: str, system: str, seed: int) -> dict[str, float]:
+    """The visited-state certificate fractions of a finished CAC run, true model."""
+    from cac.algos.config import TrainConfig, from_dict
+    from cac.algos.fit_dynamics import load_dynamics
+    from cac.certificates.metric import load_metric
+    from cac.experiments.certify import certify
+    from cac.models.policy import load_policy
+    from cac.systems import make_system
+
+    run = RunPaths.of(out)
+    config = from_dict(TrainConfig, json.loads(run.config.read_text()))
+    true = make_system(system)
+    model = load_dynamics(run.dynamics) if run.dynamics.is_dir() else true
+    report = certify(
+        model,
+        true,
+        load_metric(run.metric),
+        load_policy(run.policy),
+        config.cac.ccm.lam,
+        STATES,
+        seed=seed,
+    )
+    return {key: float(report["trajectory"]["true"][key]) for key in KEYS}
+
+
+def paired(a: list[float], b: list[float]) -> str:
+    """Mean of a − b with its 95% t interval over the pairs, and how often a is lower."""
+    from scipy import stats
+
+    d = np.asarray(a) - np.asarray(b)
+    half = stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else 0
+    return f"{d.mean():+.3f} ± {half:.3f} (lower on {int((d < 0).sum())}/{len(d)})"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--systems", default="pvtol")
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--out", default="benchmarks/runs/true-model")
+    parser.add_argument("--learned", default="benchmarks/runs/contraction")
+    parser.add_argument("--results", default="benchmarks/results")
+    parser.add_argument("--report-only", action="store_true", help="tabulate finished runs only")
+    args = parser.parse_args(argv)
+    systems, seeds = args.systems.split(","), range(args.seeds)
+    oracle = plan(systems, ["cac"], seeds, "quick", args.out, {"cac.true_model": True})
+    learned = plan(systems, ["cac"], seeds, "quick", args.learned)
+    check_existing(learned)
+    if args.report_only:
+        check_existing(oracle)
+        results = [finished_record(j) for j in oracle]
+    else:
+        results = run_sweep(oracle, args.out, workers=args.workers)
+    lines = [
+        "| system | model | seeds | test MAUC | C_M ≺ 0 (true) | some K gives C_M ≺ 0 (true) "
+        "| closed loop contracts (true) |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    rows: list[dict[str, Any]] = []
+    for system in systems:
+        pairs = [
+            (r, finished_record(j))
+            for r, j in zip(results, learned, strict=True)
+            if r["system"] == system and r["status"] == "done"
+        ]
+        pairs = [(o, lr) for o, lr in pairs if lr["status"] == "done"]
+        if not pairs:
+            continue
+        cells = {}
+        for model, records in (
+            ("true", [o for o, _ in pairs]),
+            ("learned", [lr for _, lr in pairs]),
+        ):
+            mauc = [r["summary"]["mauc_mean"] for r in records]
+            certs = [certificate(r["out"], system, r["seed"]) for r in records]
+            cells[model] = {"mauc": mauc, "certs": certs}
+            mean, half = mean_ci95(mauc)
+            medians = {k: float(np.median([c[k] for c in certs])) for k in KEYS}
+            rows.append(
+                {
+                    "system": system,
+                    "model": model,
+                    "seeds": [r["seed"] for r in records],
+                    "mauc": mauc,
+                    "mauc_mean": mean,
+                    "mauc_ci95": half,
+                    "certificates": certs,
+                    **{f"median_{k}": v for k, v in medians.items()},
+                }
+            )
+            lines.append(
+                f"| {system} | {model} | {len(records)} | {mean:.3f} ± {half or 0:.3f} | "
+                + " | ".join(f"{100 * medians[k]:.0f}%" for k in KEYS)
+                + " |"
+            )
+        true_c = [c["C_M_negative_fraction"] for c in cells["true"]["certs"]]
+        learned_c = [c["C_M_negative_fraction"] for c in cells["learned"]["certs"]]
+        lines += [
+            "",
+            f"{system}, paired by seed, true model − learned model: test MAUC "
+            f"{paired(cells['true']['mauc'], cells['learned']['mauc'])}; C_M ≺ 0 (true) "
+            f"{paired(true_c, learned_c)}; per seed "
+            + ", ".join(
+                f"seed {o['seed']}: {100 * a:.0f}% vs {100 * b:.0f}%"
+                for (o, _), a, b in zip(pairs, true_c, learned_c, strict=True)
+            )
+            + ".",
+            "",
+        ]
+    given = sys.argv[1:] if argv is None else argv
+    write_report(
+        Path(args.results),
+        "true_model",
+        "CAC with the true dynamics against CAC with the learned model (quick preset)",
+        lines,
+        machine_info(" ".join(["python benchmarks/true_model.py", *given])),
+        rows,
+    )
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -9,6 +9,7 @@ Prints a Markdown table; exits 1 if any pair differs.
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
@@ -53,7 +54,18 @@ def compare(before: Path, after: Path) -> tuple[list[str], bool]:
     return lines, same_everywhere
 
 
-if __name__ == "__main__":
-    table, same = compare(Path(sys.argv[1]), Path(sys.argv[2]))
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("before", type=Path, help="a folder of run directories")
+    parser.add_argument("after", type=Path, help="a folder with runs of the same names")
+    args = parser.parse_args(argv)
+    for folder in (args.before, args.after):
+        if not folder.is_dir():
+            parser.error(f"{folder} is not a folder")
+    table, same = compare(args.before, args.after)
     print("\n".join(table))
-    sys.exit(0 if same else 1)
+    return 0 if same else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

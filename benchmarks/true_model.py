@@ -55,13 +55,14 @@ def certificate(out: str, system: str, seed: int) -> dict[str, float]:
     return {key: float(report["trajectory"]["true"][key]) for key in KEYS}
 
 
-def paired(a: list[float], b: list[float]) -> str:
-    """Mean of a − b with its 95% t interval over the pairs, and how often a is lower."""
+def paired(a: list[float], b: list[float], higher_is_better: bool = False) -> str:
+    """Mean of a − b with its 95% t interval over the pairs, and how often a is the better."""
     from scipy import stats
 
     d = np.asarray(a) - np.asarray(b)
     half = stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else 0
-    return f"{d.mean():+.3f} ± {half:.3f} (lower on {int((d < 0).sum())}/{len(d)})"
+    better = int((d > 0).sum() if higher_is_better else (d < 0).sum())
+    return f"{d.mean():+.3f} ± {half:.3f} (the true model's better on {better}/{len(d)})"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -131,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
             "",
             f"{system}, paired by seed, true model − learned model: test MAUC "
             f"{paired(cells['true']['mauc'], cells['learned']['mauc'])}; C_M ≺ 0 (true) "
-            f"{paired(true_c, learned_c)}; per seed "
+            f"{paired(true_c, learned_c, higher_is_better=True)}; per seed "
             + ", ".join(
                 f"seed {o['seed']}: {100 * a:.0f}% vs {100 * b:.0f}%"
                 for (o, _), a, b in zip(pairs, true_c, learned_c, strict=True)

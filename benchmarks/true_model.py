@@ -90,6 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         "|---|---|---:|---:|---:|---:|---:|",
     ]
     rows: list[dict[str, Any]] = []
+    notes: list[str] = []
     for system in systems:
         pairs = [
             (r, finished_record(j))
@@ -128,9 +129,8 @@ def main(argv: list[str] | None = None) -> int:
             )
         true_c = [c["C_M_negative_fraction"] for c in cells["true"]["certs"]]
         learned_c = [c["C_M_negative_fraction"] for c in cells["learned"]["certs"]]
-        lines += [
-            "",
-            f"{system}, paired by seed, true model − learned model: test MAUC "
+        notes += [
+            f"- {system}, paired by seed, true model − learned model: test MAUC "
             f"{paired(cells['true']['mauc'], cells['learned']['mauc'])}; C_M ≺ 0 (true) "
             f"{paired(true_c, learned_c, higher_is_better=True)}; per seed "
             + ", ".join(
@@ -138,8 +138,8 @@ def main(argv: list[str] | None = None) -> int:
                 for (o, _), a, b in zip(pairs, true_c, learned_c, strict=True)
             )
             + ".",
-            "",
         ]
+    lines += ["", *notes]
     given = sys.argv[1:] if argv is None else argv
     write_report(
         Path(args.results),

@@ -4,8 +4,11 @@
 
 Trains (resumably, ``benchmarks/runs/true-model/``) CAC of the ``quick`` preset with
 ``cac.true_model``: the CMG, its certificate and the actor's certificate penalty see the true
-dynamics, no model is fitted and no data steps are spent. Each seed is paired with the same
-seed of issue 12's CAC (``benchmarks/runs/contraction/``, the learned model): test MAUC, and
+dynamics and no model is fitted. Each seed is paired with the same seed of issue 12's CAC
+(``benchmarks/runs/contraction/``, the learned model, which must have finished) and given its
+number of PPO updates: ``total_steps`` is that run's updates × the steps of one update, so the
+steps the learned run spent on the model's data are not spent on rollouts instead. Per pair:
+test MAUC, and
 the certificate of ``cac certify`` on 1 024 states the policy visited on the test bank, under
 the true model, at the run's λ (the same states and seed as ``contraction.py``). Writes
 ``benchmarks/results/true_model.{md,json}``.
@@ -16,13 +19,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from cac.eval.metrics import mean_ci95
-from cac.experiments.sweep import check_existing, finished_record, plan, run_sweep
+from cac.experiments.sweep import Job, check_existing, finished_record, job_dir, plan, run_sweep
 from cac.rundir import RunPaths
 from cac.runtime import machine_info, write_report
 
@@ -55,6 +59,19 @@ def certificate(out: str, system: str, seed: int) -> dict[str, float]:
     return {key: float(report["trajectory"]["true"][key]) for key in KEYS}
 
 
+def matched(learned: Job, out: str) -> Job:
+    """The true-model job of ``learned``'s seed, with as many PPO updates as that run made."""
+    record = finished_record(learned)
+    if record["status"] != "done":
+        raise SystemExit(f"{learned.out} has not finished: its update count sets the budget")
+    updates = record["summary"]["updates"]
+    steps = updates * learned.config().steps_per_update
+    overrides = {"cac.true_model": True, "total_steps": steps}
+    return replace(
+        learned, out=str(job_dir(out, learned.system, "cac", learned.seed)), overrides=overrides
+    )
+
+
 def paired(a: list[float], b: list[float], higher_is_better: bool = False) -> str:
     """Mean of a − b with its 95% t interval over the pairs, and how often a is the better."""
     from scipy import stats
@@ -71,19 +88,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--out", default="benchmarks/runs/true-model")
+    parser.add_argument("--together", type=int, default=None, help="seeds in one process")
     parser.add_argument("--learned", default="benchmarks/runs/contraction")
     parser.add_argument("--results", default="benchmarks/results")
     parser.add_argument("--report-only", action="store_true", help="tabulate finished runs only")
     args = parser.parse_args(argv)
     systems, seeds = args.systems.split(","), range(args.seeds)
-    oracle = plan(systems, ["cac"], seeds, "quick", args.out, {"cac.true_model": True})
     learned = plan(systems, ["cac"], seeds, "quick", args.learned)
     check_existing(learned)
+    oracle = [matched(job, args.out) for job in learned]
     if args.report_only:
         check_existing(oracle)
         results = [finished_record(j) for j in oracle]
     else:
-        results = run_sweep(oracle, args.out, workers=args.workers)
+        results = run_sweep(oracle, args.out, workers=args.workers, together=args.together)
     lines = [
         "| system | model | seeds | test MAUC | C_M ≺ 0 (true) | some K gives C_M ≺ 0 (true) "
         "| closed loop contracts (true) |",
@@ -97,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
             for r, j in zip(results, learned, strict=True)
             if r["system"] == system and r["status"] == "done"
         ]
-        pairs = [(o, lr) for o, lr in pairs if lr["status"] == "done"]
+        assert all(o["seed"] == lr["seed"] for o, lr in pairs)
         if not pairs:
             continue
         cells = {}

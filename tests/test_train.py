@@ -481,6 +481,7 @@ def test_progress_shows_the_latest_validation_of_every_seed():
 def test_true_model_ablation_fits_nothing_and_resumes_exactly(tmp_path, capsys):
     """cac.true_model: the CMG sees the true system; no data steps, no dynamics/, and the
     run resumes to the same numbers; a method that does not read the field refuses it."""
+    from cac.algos.presets import check_read
     from cac.algos.registry import algorithm_class
 
     options = {"cac.true_model": True}
@@ -499,16 +500,23 @@ def test_true_model_ablation_fits_nothing_and_resumes_exactly(tmp_path, capsys):
     assert resumed.algorithm.model() is resumed.system
     resumed.train()
     pd.testing.assert_frame_equal(_metrics(run), _metrics(tmp_path / "part"))
-    # The learned model's run differs: same seed, a fitted model and its data steps.
+    # Every step of the budget went to rollouts; the learned model's run spent some on data.
+    assert summary["env_steps"] == summary["updates"] * 16 * 16
     learned = _train(tmp_path, "learned").train()
-    assert learned["env_steps"] > summary["env_steps"]
+    assert learned["updates"] < summary["updates"]
     # Certified without --dynamics: the true system stands in for the model.
     argv = ["certify", "--metric", str(run / "metric.pt"), "--samples", "16", "--json"]
     assert main(argv) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["dynamics"] == "true system"
     assert report["uniform"]["learned"] == report["uniform"]["true"]
+    # ... but a run that planned with a learned model needs its --dynamics.
+    argv = ["certify", "--metric", str(tmp_path / "learned" / "metric.pt"), "--samples", "16"]
+    assert main(argv) == 2
+    assert "pass --dynamics" in capsys.readouterr().err
     for algo in ("c3m", "lqr", "ppo"):
         assert not algorithm_class(algo).reads("cac.true_model")
         assert not algorithm_class(algo).uses_true_model(config)
+        with pytest.raises(ValueError, match=r"cac\.true_model"):
+            check_read([algo], ["car"], "smoke", options)
     assert algorithm_class("c3m").fits_model(config)

@@ -188,9 +188,11 @@ def cmd_certify(args: argparse.Namespace) -> int:
     from cac.systems import make_system, system_name
 
     cmg = load_metric(args.metric)
-    learned = (
-        make_system(cmg.config.system) if args.dynamics is None else load_dynamics(args.dynamics)
-    )
+    if args.dynamics is None:
+        _check_true_model_run(Path(args.metric))
+        learned = make_system(cmg.config.system)
+    else:
+        learned = load_dynamics(args.dynamics)
     policy = None if args.policy is None else load_feedback_policy(args.policy)
     # A policy names its system as the run does (module:Class for a user's own robot).
     policy_system = None if policy is None else system_name(policy.config.system)
@@ -213,6 +215,26 @@ def cmd_certify(args: argparse.Namespace) -> int:
     else:
         print(format_report(report))
     return 0
+
+
+def _check_true_model_run(path: Path) -> None:
+    """Refuse to certify without ``--dynamics`` the metric of a run that planned with a learned
+    model: its "learned" rows would be the true system's (a metric outside a run is the
+    caller's to vouch for)."""
+    from cac.algos.registry import algorithm_class
+    from cac.rundir import RunPaths
+    from cac.runs import load_run_config
+
+    run = RunPaths.of(path.parent)
+    if not run.config.is_file():
+        return
+    config = load_run_config(run.root)
+    cls = algorithm_class(config.algo)
+    if cls.fits_dynamics and not cls.uses_true_model(config):
+        raise ValueError(
+            f"{path} was trained on a learned model: pass --dynamics {run.dynamics} "
+            "(only a run with cac.true_model is certified without it)"
+        )
 
 
 def _metric_lam(path: Path) -> float:
@@ -712,7 +734,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--dynamics",
         help="directory written by fit-dynamics (a run's dynamics/); without it the metric's "
-        "own system stands in for the learned model (a run with cac.true_model)",
+        "own system stands in for the learned model (a run with cac.true_model, or a metric "
+        "outside any run)",
     )
     p.add_argument("--metric", required=True, help="metric checkpoint (metric.pt)")
     p.add_argument("--policy", help="a run's policy.pt (PPO, CAC or C3M); without it δu = 0")

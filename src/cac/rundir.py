@@ -7,7 +7,8 @@ A run directory holds::
     checkpoint.pt      the latest resumable state (networks, optimisers, simulator, generators)
     policy.pt          the policy with the best validation-bank MAUC (learned controllers)
     metric.pt          the metric saved with that policy (CAC, C3M)
-    dynamics/          the learned model (model-based algorithms; ``cac fit-dynamics`` layout)
+    dynamics/          the learned model (model-based algorithms, except CAC with
+                       ``cac.true_model``; ``cac fit-dynamics`` layout)
     sdc.pt             the state-dependent factorisation (SD-LQR)
     test/              the final evaluation on the test bank (tables, plot)
     eval-BANK/         what ``cac eval`` wrote (tables, plot, summary.json); a perturbed plant

@@ -81,6 +81,7 @@ class Algorithm(ABC):
     ) -> None:
         self.config, self.system, self.generators = config, system, generators
         self.learned: ControlAffineSystem | None = None
+        """The model the method plans with: the fitted one, or the true system."""
 
     def attach_model(self, learned: ControlAffineSystem) -> None:
         """Receive the frozen learned model (after the fit, or on resume from ``dynamics/``),
@@ -94,7 +95,7 @@ class Algorithm(ABC):
         """The model of the dynamics the method plans with (learned, or the true system where
         :meth:`uses_true_model`); an error for an algorithm that has none attached."""
         if self.learned is None:
-            raise RuntimeError(f"{type(self).__name__} has no learned model attached")
+            raise RuntimeError(f"{type(self).__name__} has no dynamics model attached")
         return self.learned
 
     @classmethod

@@ -599,6 +599,8 @@ def fit_run(
                 save_dynamics(run.dynamics, config.cac.dynamics, fit)
                 log(f"dynamics: held-out MSE {fit.metrics['heldout_mse']:.3g}")
                 algorithm.attach_model(learned)
+            elif cls.uses_true_model(config):
+                algorithm.attach_model(system)
             algorithm.fit(run, fit, log)
         wall = time.perf_counter() - start
         summary = final_evaluation(run, config, cls)

@@ -99,9 +99,10 @@ def main(argv: list[str] | None = None) -> int:
     oracle = [matched(job, args.out) for job in learned]
     if args.report_only:
         check_existing(oracle)
-        results = [finished_record(j) for j in oracle]
     else:
-        results = run_sweep(oracle, args.out, workers=args.workers, together=args.together)
+        run_sweep(oracle, args.out, workers=args.workers, together=args.together)
+    # Read back in the plan's order (the sweep reports its jobs as they finish).
+    results = [finished_record(j) for j in oracle]
     lines = [
         "| system | model | seeds | test MAUC | C_M ≺ 0 (true) | some K gives C_M ≺ 0 (true) "
         "| closed loop contracts (true) |",

@@ -181,33 +181,73 @@ def cmd_fit_dynamics(args: argparse.Namespace) -> int:
 
 
 def cmd_certify(args: argparse.Namespace) -> int:
+    from dataclasses import asdict
+
     from cac.algos.fit_dynamics import load_dynamics
-    from cac.certificates.metric import load_metric
-    from cac.experiments.certify import certify, format_report, load_feedback_policy
+    from cac.certificates.fit import MetricFitConfig
+    from cac.certificates.metric import MetricGenerator, load_metric, save_metric
+    from cac.experiments.certify import (
+        FIT_BANK,
+        certify,
+        fit_to_controller,
+        format_report,
+        load_feedback_policy,
+    )
     from cac.io import write_json
     from cac.systems import make_system, system_name
 
-    cmg = load_metric(args.metric)
-    if args.dynamics is None:
-        _check_true_model_run(Path(args.metric))
-        learned = make_system(cmg.config.system)
-    else:
-        learned = load_dynamics(args.dynamics)
+    fitting = args.fit_steps is not None
+    if args.metric is None and not fitting:
+        raise ValueError("give --metric, or --fit-steps to fit a fresh metric to the controller")
+    if args.save_metric is not None:
+        if not fitting:
+            raise ValueError("--save-metric saves a fitted metric: give --fit-steps too")
+        if Path(args.save_metric).exists() and not args.force:
+            raise ValueError(f"{args.save_metric} exists; choose another path, or pass --force")
     policy = None if args.policy is None else load_feedback_policy(args.policy)
     # A policy names its system as the run does (module:Class for a user's own robot).
     policy_system = None if policy is None else system_name(policy.config.system)
-    if cmg.config.system != learned.name or policy_system not in (None, learned.name):
+    cmg = None if args.metric is None else load_metric(args.metric)
+    if args.dynamics is not None:
+        learned = load_dynamics(args.dynamics)
+    else:
+        if args.metric is not None:
+            _check_true_model_run(Path(args.metric))
+        name = cmg.config.system if cmg is not None else policy_system
+        if name is None:
+            raise ValueError("name the system: give --dynamics, --metric or --policy")
+        learned = make_system(name)
+    true = make_system(learned.name)
+    metric_system = learned.name if cmg is None else cmg.config.system
+    if metric_system != learned.name or policy_system not in (None, learned.name):
         raise ValueError(
-            f"the dynamics are for {learned.name}, the metric for {cmg.config.system}"
+            f"the dynamics are for {learned.name}, the metric for {metric_system}"
             + (f", the policy for {policy.config.system}" if policy else "")
         )
-    lam = args.lam if args.lam is not None else _metric_lam(Path(args.metric))
-    report = certify(learned, make_system(learned.name), cmg, policy, lam, args.samples, args.seed)
+    lam = args.lam if args.lam is not None else _recorded_lam(args.metric, args.policy)
+    fit = None
+    if fitting:
+        config = MetricFitConfig(steps=args.fit_steps)
+        if cmg is None:
+            cmg = MetricGenerator.for_system(true, stochastic=False)
+        fit = fit_to_controller(learned, true, cmg, policy, lam, config, args.fit_states, args.seed)
+        if args.save_metric is not None:
+            save_metric(args.save_metric, cmg, lam, {"fitted_to": args.policy})
+    assert cmg is not None  # loaded, or made for the fit
+    report = certify(learned, true, cmg, policy, lam, args.samples, args.seed)
     report.update(
         dynamics="true system" if args.dynamics is None else str(args.dynamics),
-        metric=str(args.metric),
+        metric=args.metric,
         policy=args.policy,
     )
+    if fit is not None:
+        report["fit"] = {
+            **asdict(fit),
+            "bank": FIT_BANK,
+            "model": report["dynamics"],
+            "start": args.metric or "fresh",
+            "saved_to": args.save_metric,
+        }
     if args.out:
         write_json(Path(args.out), report)
     if args.json:
@@ -237,18 +277,23 @@ def _check_true_model_run(path: Path) -> None:
         )
 
 
-def _metric_lam(path: Path) -> float:
-    """The contraction rate the metric at ``path`` was trained at: as the file records it,
-    else as its run's config gives it (C3M's own, CAC's otherwise; files saved before λ was
-    recorded), else 0.5; a run's config that does not load is an error that names it."""
+def _recorded_lam(metric: str | None, policy: str | None) -> float:
+    """The contraction rate to certify at: the one the metric was trained at, as its file
+    records it; else as the run's config gives it (C3M's own, CAC's otherwise), the run being
+    the metric's (files saved before λ was recorded) or, without a metric, the policy's; else
+    0.5. A run's config that does not load is an error that names it."""
     from cac.certificates.metric import metric_lam
     from cac.rundir import RunPaths
     from cac.runs import load_run_config
 
-    recorded = metric_lam(path)
-    if recorded is not None:
-        return recorded
-    run_dir = path.parent
+    if metric is not None:
+        recorded = metric_lam(metric)
+        if recorded is not None:
+            return recorded
+    source = metric if metric is not None else policy
+    if source is None:
+        return 0.5
+    run_dir = Path(source).parent
     if not RunPaths.of(run_dir).config.is_file():
         return 0.5
     config = load_run_config(run_dir)
@@ -737,7 +782,10 @@ def build_parser() -> argparse.ArgumentParser:
         "own system stands in for the learned model (a run with cac.true_model, or a metric "
         "outside any run)",
     )
-    p.add_argument("--metric", required=True, help="metric checkpoint (metric.pt)")
+    p.add_argument(
+        "--metric",
+        help="metric checkpoint (metric.pt); may be left out with --fit-steps (a fresh metric)",
+    )
     p.add_argument("--policy", help="a run's policy.pt (PPO, CAC or C3M); without it δu = 0")
     p.add_argument(
         "--lam",
@@ -747,6 +795,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--samples", type=_positive_int, default=2048, help="states per set")
     p.add_argument("--seed", type=_seed, default=0, help="random seed of the sampled states")
+    p.add_argument(
+        "--fit-steps",
+        type=_positive_int,
+        help="first fit the metric (--metric, or a fresh one) to the frozen controller: this "
+        "many Adam steps on C_M ≺ 0 under the model certified with (--dynamics, else the true "
+        "system), on states it visits on the validation bank",
+    )
+    p.add_argument(
+        "--fit-states",
+        type=_positive_int,
+        default=8192,
+        help="visited validation-bank states the fit uses",
+    )
+    p.add_argument("--save-metric", help="write the fitted metric to this file")
+    p.add_argument("--force", action="store_true", help="let --save-metric replace a file")
     p.add_argument("--out", help="also write the report as JSON to this file")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_certify)

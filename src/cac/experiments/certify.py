@@ -3,6 +3,8 @@
 States come from two sets: uniform over X (with a reference point x* = x − e, e ~ U(Xₑ), and
 u* ~ U(0.75·U)), and the states visited by the controller on the test bank. On each, the
 conditions are evaluated under the learned model (what training saw) and under the true model.
+A metric can first be fitted to the frozen controller (:func:`fit_to_controller`) on states it
+visits on the validation bank, never on the test bank the report then certifies on.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from typing import Any
 
 import torch
 
+from cac.certificates.fit import MetricFit, MetricFitConfig, fit_feedback_metric
 from cac.certificates.metric import MetricGenerator
 from cac.certificates.statistics import condition_stats, conditions, uniform_states
 from cac.checkpoints import saved_kind
@@ -44,6 +47,29 @@ def trajectory_states(
     return visited_states(
         bank, rollout(system, controller, bank), count, torch.Generator().manual_seed(seed)
     )
+
+
+FIT_BANK = "validation"
+"""The bank whose visited states a metric is fitted on: not the test bank it is reported on."""
+
+
+def fit_to_controller(
+    model: ControlAffineSystem,
+    true: ControlAffineSystem,
+    cmg: MetricGenerator,
+    policy: GaussianPolicy | C3MController | None,
+    lam: float,
+    config: MetricFitConfig,
+    states: int = 8192,
+    seed: int = 0,
+) -> MetricFit:
+    """Fit ``cmg``'s mean metric in place to the frozen controller (δu = 0 without a policy)
+    under ``model``, on ``states`` states the controller visits on the validation bank of the
+    ``true`` system (the simulator); the fit's minibatches are drawn from ``seed``."""
+    fit_states = trajectory_states(true, policy, states, seed, FIT_BANK)
+    feedback = None if policy is None else policy.mean
+    generator = torch.Generator().manual_seed(seed)
+    return fit_feedback_metric(cmg, model, fit_states, feedback, lam, config, generator)
 
 
 def certify(
@@ -88,6 +114,13 @@ def format_report(report: dict[str, Any]) -> str:
         f"{report['controller']}",
         f"conditions: {', '.join(report['conditions'])}",
     ]
+    fit = report.get("fit")
+    if fit is not None:
+        lines.append(
+            f"metric fitted to the controller ({fit['start']}, {fit['steps']} steps under "
+            f"{fit['model']}, {fit['states']} visited {fit['bank']}-bank states): C_M≺0 there "
+            f"{fit['fraction_before']:.1%} → {fit['fraction_after']:.1%}"
+        )
     if report["driftless"]:
         lines.append(
             "  (driftless, f ≡ 0: C_W1 = 2λ·B⊥ᵀWB⊥ ≻ 0 for every W, so Eq. 4 cannot hold and "

@@ -1,0 +1,167 @@
+"""Is a policy's closed loop certifiable at all? A metric fitted to each finished policy.
+
+    python benchmarks/fitted_certificate.py --systems pvtol,quadrotor --seeds 3 [--report-only]
+
+For each finished run of issue 12's table (``benchmarks/runs/contraction/``: CAC, PPO and the
+fixed metric, seeds 0 … S−1), a fresh deterministic metric is fitted to the frozen policy
+(:func:`cac.experiments.certify.fit_to_controller`, ``--steps`` Adam steps) on 8 192 states
+the policy visits on the *validation* bank (drawn with the run's seed), under the true model
+(every method's policy is asked the same question) and, for CAC, also under its own learned
+model and starting from its co-trained metric. Each metric is then certified as
+``contraction.py`` certifies CAC's: C_M ≺ 0 at the run's λ on 1 024 states the policy visits on
+the *test* bank (seed = the run's seed), under the true model and, for CAC, the learned one.
+Cells are cached in the JSON (an interrupted run resumes); writes
+``benchmarks/results/fitted_certificate.{md,json}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from cac.io import write_json, write_text
+from cac.runtime import machine_info
+
+FIT_STATES = 8192
+TEST_STATES = 1024
+METHODS = ("cac", "ppo", "cac-fixed-metric")
+
+
+def fit_cell(root: Path, system: str, algo: str, seed: int, steps: int) -> dict[str, Any]:
+    """The fitted metrics' certificates of one finished run (see the module docstring)."""
+    from cac.algos.config import TrainConfig, from_dict
+    from cac.algos.fit_dynamics import load_dynamics
+    from cac.certificates.fit import MetricFitConfig
+    from cac.certificates.metric import MetricGenerator, load_metric
+    from cac.experiments.certify import certify, fit_to_controller, load_feedback_policy
+    from cac.rundir import RunPaths
+    from cac.systems import make_system
+
+    run = RunPaths.of(root / "runs" / system / algo / f"seed{seed}")
+    config = from_dict(TrainConfig, json.loads(run.config.read_text()))
+    lam = config.cac.ccm.lam
+    true = make_system(system)
+    policy = load_feedback_policy(run.policy)
+    learned = load_dynamics(run.dynamics) if run.dynamics.is_dir() else None
+    fit_config = MetricFitConfig(steps=steps)
+
+    def certified(model: Any, cmg: MetricGenerator) -> dict[str, float]:
+        report = certify(model, true, cmg, policy, lam, TEST_STATES, seed=seed)
+        return {
+            name: float(report["trajectory"][name]["C_M_negative_fraction"])
+            for name in ("learned", "true")
+        }
+
+    def fitted(model: Any, cmg: MetricGenerator) -> dict[str, Any]:
+        start = time.perf_counter()
+        fit = fit_to_controller(model, true, cmg, policy, lam, fit_config, FIT_STATES, seed)
+        return {
+            "fit_fraction_before": fit.fraction_before,
+            "fit_fraction_after": fit.fraction_after,
+            "fit_seconds": time.perf_counter() - start,
+            "test": certified(learned or true, cmg),
+        }
+
+    cell: dict[str, Any] = {"lam": lam, "steps": steps}
+    cell["fresh_true"] = fitted(true, MetricGenerator.for_system(true, stochastic=False))
+    if learned is not None:
+        cell["fresh_learned"] = fitted(learned, MetricGenerator.for_system(true, stochastic=False))
+    if run.metric.is_file() and algo == "cac":
+        cotrained = load_metric(run.metric)
+        cell["cotrained"] = {"test": certified(learned or true, cotrained)}
+        cell["polished_learned"] = fitted(learned or true, copy.deepcopy(cotrained))
+    return cell
+
+
+def summarise(cells: dict[str, Any], systems: list[str], algos: list[str]) -> list[str]:
+    """The Markdown table: per system and method, the median (range) over seeds of each
+    metric's C_M ≺ 0 fraction on visited test-bank states."""
+
+    def column(system: str, algo: str, kind: str, model: str) -> str:
+        values = [
+            c[kind]["test"][model]
+            for key, c in cells.items()
+            if key.startswith(f"{system}/{algo}/") and kind in c
+        ]
+        if not values:
+            return "–"
+        lo, med, hi = np.min(values), np.median(values), np.max(values)
+        return f"{med:.0%} ({lo:.0%}–{hi:.0%})"
+
+    lines = [
+        "| system | method | seeds | co-trained, true model | fitted (true model), true "
+        "| fitted (learned model), learned / true | co-trained + fit (learned), learned / true |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for system in systems:
+        for algo in algos:
+            seeds = sum(1 for key in cells if key.startswith(f"{system}/{algo}/"))
+            if not seeds:
+                continue
+            lines.append(
+                f"| {system} | {algo} | {seeds} | {column(system, algo, 'cotrained', 'true')} "
+                f"| {column(system, algo, 'fresh_true', 'true')} "
+                f"| {column(system, algo, 'fresh_learned', 'learned')} / "
+                f"{column(system, algo, 'fresh_learned', 'true')} "
+                f"| {column(system, algo, 'polished_learned', 'learned')} / "
+                f"{column(system, algo, 'polished_learned', 'true')} |"
+            )
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--systems", default="car,pvtol,neurallander,quadrotor,turtlebot")
+    parser.add_argument("--algos", default=",".join(METHODS))
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--runs", default="benchmarks/runs/contraction")
+    parser.add_argument("--out", default="benchmarks/results/fitted_certificate")
+    parser.add_argument("--report-only", action="store_true")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    systems, algos = args.systems.split(","), args.algos.split(",")
+    out = Path(args.out)
+    cache = out.with_suffix(".json")
+    data = json.loads(cache.read_text()) if cache.is_file() else {"cells": {}}
+    cells: dict[str, Any] = data["cells"]
+    if not args.report_only:
+        for system in systems:
+            for algo in algos:
+                for seed in range(args.seeds):
+                    key = f"{system}/{algo}/{seed}"
+                    if key in cells and cells[key]["steps"] == args.steps:
+                        continue
+                    cells[key] = fit_cell(Path(args.runs), system, algo, seed, args.steps)
+                    print(key, json.dumps(cells[key]), flush=True)
+                    data["machine"] = machine_info(" ".join(["python", *sys.argv]))
+                    write_json(cache, data)
+    lines = [
+        "# Issue 12: is the closed loop certifiable? A metric fitted to each finished policy",
+        "",
+        f"Command: `{' '.join(['python', *sys.argv])}` (see the script's docstring for the "
+        "protocol). C_M ≺ 0 on 1 024 states each policy visits on the test bank, at the run's "
+        "λ: median (min–max) over seeds. *Co-trained*: CAC's own `metric.pt`. *Fitted*: a "
+        f"fresh metric, {args.steps} Adam steps on 8 192 states the frozen policy visits on the "
+        "validation bank, under the model named. *Co-trained + fit*: CAC's metric trained on "
+        "further, the same way, under its learned model.",
+        "",
+        *summarise(cells, systems, algos),
+        "",
+        *(f"- {k}: {v}" for k, v in data.get("machine", {}).items()),
+    ]
+    write_text(out.with_suffix(".md"), "\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,125 @@
+"""A contraction metric fitted to one fixed feedback law: the certificate of a trained policy.
+
+CAC's CMG learns its metric alongside a policy that keeps changing; the metric it saves was
+last trained on rollouts of earlier policies. Here the policy and the model are frozen and only
+the metric learns, on states the policy visits, so the question asked is the certificate's own:
+does *some* metric make C_M ≺ 0 (Eq. 3) along this closed loop? Any trained controller can be
+asked (PPO's and C3M's too), which is what separates a policy that contracts from a metric
+that fails to show it.
+
+The loss is scale-free: C_M is taken in the metric, LᵀC_M L with W = LLᵀ, whose eigenvalues are
+those of W·C_M, the rates (d/dt δxᵀMδx)/(δxᵀMδx) + 2λ along the generalised eigenvectors (in
+1/s, whatever the scale of M); its sign, and so the certificate, is that of C_M (Sylvester's
+law of inertia). L_PD(w_ub·I − W) keeps W bounded, as in Eq. (9).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from cac.certificates.ccm import ClosedLoop, FeedbackFn, ccm_residuals, closed_loop
+from cac.certificates.losses import l_pd
+from cac.certificates.metric import MetricFn, MetricGenerator
+from cac.sim.tracking import Observation
+from cac.systems.base import ControlAffineSystem
+
+GRAD_CLIP = 10.0
+"""Gradient-norm clip of every step (as the CMG's in CAC)."""
+
+
+@dataclass(frozen=True)
+class MetricFitConfig:
+    """How the metric is fitted: Adam on minibatches of the fixed states."""
+
+    steps: int = 2000
+    batch: int = 1024
+    lr: float = 1e-3
+    margin: float = 0.05
+    """ε (1/s): λ_max(W·C_M) ≤ −ε is asked for, not merely < 0."""
+    w_ub: float = 10.0
+    """Soft upper bound W ≼ w_ub·I."""
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be positive, got {self.lr}")
+        if not self.margin >= 0:
+            raise ValueError(f"margin must be non-negative, got {self.margin}")
+        if not self.w_ub > 0:
+            raise ValueError(f"w_ub must be positive, got {self.w_ub}")
+
+
+@dataclass(frozen=True)
+class MetricFit:
+    """What the fit did: its steps, and its loss and C_M ≺ 0 fraction on the fitted states
+    before and after."""
+
+    steps: int
+    states: int
+    loss_before: float
+    loss_after: float
+    fraction_before: float
+    fraction_after: float
+
+
+def feedback_metric_loss(
+    W_fn: MetricFn, loop: ClosedLoop, x: Tensor, lam: float, margin: float, w_ub: float
+) -> tuple[Tensor, Tensor]:
+    """Per-state loss relu(r + ε) + L_PD(w_ub·I − W) (eigenvalue form), and r, where
+    r = λ_max(LᵀC_M L), W = LLᵀ, is the worst rate of C_M taken in the metric (r < 0 iff
+    C_M ≺ 0; r does not change when W is scaled): x: (N, n) → (N,), (N,)."""
+    res = ccm_residuals(W_fn, loop, x, lam)
+    L = torch.linalg.cholesky(res.W)
+    rate = torch.linalg.eigvalsh(L.transpose(-1, -2) @ res.C_M @ L)[..., -1]
+    eye = torch.eye(x.shape[-1], dtype=x.dtype)
+    return torch.relu(rate + margin) + l_pd(w_ub * eye - res.W, "eigen"), rate
+
+
+def fit_feedback_metric(
+    cmg: MetricGenerator,
+    model: ControlAffineSystem,
+    states: Observation,
+    feedback: FeedbackFn | None,
+    lam: float,
+    config: MetricFitConfig,
+    generator: torch.Generator,
+) -> MetricFit:
+    """Train ``cmg``'s mean metric in place so that C_M ≺ 0 at rate λ along the closed loop of
+    ``model`` and the frozen ``feedback`` (None: δu = 0) at ``states`` (fields (P, ·)).
+
+    The model's terms and the feedback's u and K are computed once; each step draws a
+    minibatch by reshuffling ``generator``'s permutation of the P states.
+    """
+    x, x_ref, u_ref, t = (field.float() for field in states)
+    size = x.shape[0]
+    loop = closed_loop(model, x, x_ref, u_ref, feedback, t).detached()
+
+    def evaluate() -> tuple[float, float]:
+        with torch.no_grad():
+            loss, rate = feedback_metric_loss(cmg.W, loop, x, lam, config.margin, config.w_ub)
+        return float(loss.detach().mean()), float((rate < 0).float().mean())
+
+    loss_before, fraction_before = evaluate()
+    optimiser = torch.optim.Adam(cmg.parameters(), lr=config.lr)
+    batch = min(config.batch, size)
+    order, cursor = torch.empty(0, dtype=torch.long), 0
+    for _ in range(config.steps):
+        if cursor + batch > order.shape[0]:
+            order, cursor = torch.randperm(size, generator=generator), 0
+        idx, cursor = order[cursor : cursor + batch], cursor + batch
+        part = ClosedLoop(*(term[idx] for term in loop))
+        loss, _ = feedback_metric_loss(cmg.W, part, x[idx], lam, config.margin, config.w_ub)
+        total = loss.mean()
+        if not torch.isfinite(total):
+            raise RuntimeError("the metric fit's loss became non-finite; lower its lr")
+        optimiser.zero_grad(set_to_none=True)
+        total.backward()
+        torch.nn.utils.clip_grad_norm_(cmg.parameters(), GRAD_CLIP)
+        optimiser.step()
+    loss_after, fraction_after = evaluate()
+    return MetricFit(config.steps, size, loss_before, loss_after, fraction_before, fraction_after)

@@ -6,10 +6,11 @@ For each finished run of issue 12's table (``benchmarks/runs/contraction/``: CAC
 fixed metric, seeds 0 … S−1), a fresh deterministic metric is fitted to the frozen policy
 (:func:`cac.experiments.certify.fit_to_controller`, ``--steps`` Adam steps) on 8 192 states
 the policy visits on the *validation* bank (drawn with the run's seed), under the true model
-(every method's policy is asked the same question) and, for CAC, also under its own learned
-model and starting from its co-trained metric. Each metric is then certified as
-``contraction.py`` certifies CAC's: C_M ≺ 0 at the run's λ on 1 024 states the policy visits on
-the *test* bank (seed = the run's seed), under the true model and, for CAC, the learned one.
+(every method's policy is asked the same question; its weights drawn from the run's seed) and,
+for CAC, also from its co-trained metric under its own learned model (what a user without the
+true dynamics can do). Each metric is then certified as ``contraction.py`` certifies CAC's:
+C_M ≺ 0 at the run's λ on 1 024 states the policy visits on the *test* bank (seed = the run's
+seed), under the true model and, for CAC, the learned one.
 Cells are cached in the JSON (an interrupted run resumes); writes
 ``benchmarks/results/fitted_certificate.{md,json}``.
 """
@@ -39,7 +40,7 @@ def fit_cell(root: Path, system: str, algo: str, seed: int, steps: int) -> dict[
     """The fitted metrics' certificates of one finished run (see the module docstring)."""
     from cac.algos.config import TrainConfig, from_dict
     from cac.algos.fit_dynamics import load_dynamics
-    from cac.certificates.fit import MetricFitConfig
+    from cac.certificates.fit import MetricFitConfig, fresh_metric
     from cac.certificates.metric import MetricGenerator, load_metric
     from cac.experiments.certify import certify, fit_to_controller, load_feedback_policy
     from cac.rundir import RunPaths
@@ -71,9 +72,7 @@ def fit_cell(root: Path, system: str, algo: str, seed: int, steps: int) -> dict[
         }
 
     cell: dict[str, Any] = {"lam": lam, "steps": steps}
-    cell["fresh_true"] = fitted(true, MetricGenerator.for_system(true, stochastic=False))
-    if learned is not None:
-        cell["fresh_learned"] = fitted(learned, MetricGenerator.for_system(true, stochastic=False))
+    cell["fresh_true"] = fitted(true, fresh_metric(true, seed))
     if run.metric.is_file() and algo == "cac":
         cotrained = load_metric(run.metric)
         cell["cotrained"] = {"test": certified(learned or true, cotrained)}
@@ -97,9 +96,9 @@ def summarise(cells: dict[str, Any], systems: list[str], algos: list[str]) -> li
         return f"{med:.0%} ({lo:.0%}–{hi:.0%})"
 
     lines = [
-        "| system | method | seeds | co-trained, true model | fitted (true model), true "
-        "| fitted (learned model), learned / true | co-trained + fit (learned), learned / true |",
-        "|---|---|---:|---:|---:|---:|---:|",
+        "| system | method | seeds | co-trained metric, learned / true model | fresh metric "
+        "fitted under the true model | co-trained + fit under the learned model, learned / true |",
+        "|---|---|---:|---:|---:|---:|",
     ]
     for system in systems:
         for algo in algos:
@@ -107,10 +106,9 @@ def summarise(cells: dict[str, Any], systems: list[str], algos: list[str]) -> li
             if not seeds:
                 continue
             lines.append(
-                f"| {system} | {algo} | {seeds} | {column(system, algo, 'cotrained', 'true')} "
+                f"| {system} | {algo} | {seeds} | {column(system, algo, 'cotrained', 'learned')} / "
+                f"{column(system, algo, 'cotrained', 'true')} "
                 f"| {column(system, algo, 'fresh_true', 'true')} "
-                f"| {column(system, algo, 'fresh_learned', 'learned')} / "
-                f"{column(system, algo, 'fresh_learned', 'true')} "
                 f"| {column(system, algo, 'polished_learned', 'learned')} / "
                 f"{column(system, algo, 'polished_learned', 'true')} |"
             )
@@ -149,10 +147,10 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"Command: `{' '.join(['python', *sys.argv])}` (see the script's docstring for the "
         "protocol). C_M ≺ 0 on 1 024 states each policy visits on the test bank, at the run's "
-        "λ: median (min–max) over seeds. *Co-trained*: CAC's own `metric.pt`. *Fitted*: a "
-        f"fresh metric, {args.steps} Adam steps on 8 192 states the frozen policy visits on the "
-        "validation bank, under the model named. *Co-trained + fit*: CAC's metric trained on "
-        "further, the same way, under its learned model.",
+        "λ: median (min–max) over seeds. *Co-trained*: CAC's own `metric.pt`. *Fresh*: a "
+        f"new metric, {args.steps} Adam steps on 8 192 states the frozen policy visits on the "
+        "validation bank, under the true model. *Co-trained + fit*: CAC's metric trained "
+        "further the same way, under its learned model.",
         "",
         *summarise(cells, systems, algos),
         "",

@@ -5,8 +5,13 @@ import json
 import pytest
 import torch
 
-from cac.certificates.ccm import closed_loop, ccm_residuals
-from cac.certificates.fit import MetricFitConfig, feedback_metric_loss, fit_feedback_metric
+from cac.certificates.ccm import ccm_residuals, closed_loop
+from cac.certificates.fit import (
+    MetricFitConfig,
+    feedback_metric_loss,
+    fit_feedback_metric,
+    fresh_metric,
+)
 from cac.certificates.metric import MetricGenerator, load_metric, metric_lam
 from cac.cli import main
 from cac.sim.tracking import Observation
@@ -74,6 +79,16 @@ def test_fit_loss_rate_does_not_change_with_the_metrics_scale():
     assert torch.equal(rate < 0, torch.linalg.eigvalsh(C_M)[:, -1] < 0)
 
 
+def test_fresh_metric_is_drawn_from_its_seed_alone():
+    system = Linear()
+    torch.manual_seed(123)
+    state = torch.random.get_rng_state()
+    a, b, c = (fresh_metric(system, seed) for seed in (4, 4, 5))
+    assert torch.equal(torch.random.get_rng_state(), state)
+    x = _states(8, 0).x
+    assert torch.equal(a.W(x), b.W(x)) and not torch.equal(a.W(x), c.W(x))
+
+
 @pytest.mark.parametrize("value", [0, -1])
 def test_fit_config_refuses_bad_steps(value):
     with pytest.raises(ValueError, match="steps must be at least 1"):
@@ -104,8 +119,9 @@ def test_certify_fits_a_fresh_metric_to_a_policy_and_saves_it(tmp_path, capsys):
     assert main(argv) == 2
     assert f"{saved} exists" in capsys.readouterr().err
     assert saved.read_bytes() == before
+    # The fresh metric's weights come from --seed: the same command gives the same report.
     assert main([*argv, "--force"]) == 0
-    capsys.readouterr()
+    assert json.loads(capsys.readouterr().out) == report
 
 
 def test_certify_without_a_metric_needs_a_fit(tmp_path, capsys):

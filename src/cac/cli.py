@@ -184,8 +184,8 @@ def cmd_certify(args: argparse.Namespace) -> int:
     from dataclasses import asdict
 
     from cac.algos.fit_dynamics import load_dynamics
-    from cac.certificates.fit import MetricFitConfig
-    from cac.certificates.metric import MetricGenerator, load_metric, save_metric
+    from cac.certificates.fit import MetricFitConfig, fresh_metric
+    from cac.certificates.metric import load_metric, save_metric
     from cac.experiments.certify import (
         FIT_BANK,
         certify,
@@ -229,7 +229,7 @@ def cmd_certify(args: argparse.Namespace) -> int:
     if fitting:
         config = MetricFitConfig(steps=args.fit_steps)
         if cmg is None:
-            cmg = MetricGenerator.for_system(true, stochastic=False)
+            cmg = fresh_metric(true, args.seed)
         fit = fit_to_controller(learned, true, cmg, policy, lam, config, args.fit_states, args.seed)
         if args.save_metric is not None:
             save_metric(args.save_metric, cmg, lam, {"fitted_to": args.policy})
@@ -800,7 +800,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive_int,
         help="first fit the metric (--metric, or a fresh one) to the frozen controller: this "
         "many Adam steps on C_M ≺ 0 under the model certified with (--dynamics, else the true "
-        "system), on states it visits on the validation bank",
+        "system), on states it visits on the validation bank (a fresh metric's weights, the "
+        "states and the minibatches drawn from --seed)",
     )
     p.add_argument(
         "--fit-states",

@@ -67,6 +67,14 @@ class MetricFit:
     fraction_after: float
 
 
+def fresh_metric(system: ControlAffineSystem, seed: int) -> MetricGenerator:
+    """A new deterministic metric for ``system`` whose weights are drawn from ``seed`` (the
+    global generator's state is left as it was)."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return MetricGenerator.for_system(system, stochastic=False)
+
+
 def feedback_metric_loss(
     W_fn: MetricFn, loop: ClosedLoop, x: Tensor, lam: float, margin: float, w_ub: float
 ) -> tuple[Tensor, Tensor]:

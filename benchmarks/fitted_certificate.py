@@ -56,10 +56,9 @@ def fit_cell(root: Path, system: str, algo: str, seed: int, steps: int) -> dict[
 
     def certified(model: Any, cmg: MetricGenerator) -> dict[str, float]:
         report = certify(model, true, cmg, policy, lam, TEST_STATES, seed=seed)
-        return {
-            name: float(report["trajectory"][name]["C_M_negative_fraction"])
-            for name in ("learned", "true")
-        }
+        visited = report["trajectory"]
+        figures = {name: float(visited[name]["C_M_negative_fraction"]) for name in visited}
+        return {**figures, "W_span": float(visited["true"]["W_span"])}
 
     def fitted(model: Any, cmg: MetricGenerator) -> dict[str, Any]:
         start = time.perf_counter()
@@ -80,37 +79,47 @@ def fit_cell(root: Path, system: str, algo: str, seed: int, steps: int) -> dict[
     return cell
 
 
-def summarise(cells: dict[str, Any], systems: list[str], algos: list[str]) -> list[str]:
-    """The Markdown table: per system and method, the median (range) over seeds of each
-    metric's C_M ≺ 0 fraction on visited test-bank states."""
+def summarise(
+    cells: dict[str, Any], systems: list[str], algos: list[str], seeds: int, steps: int
+) -> list[str]:
+    """The Markdown table: per system and method, the median (min–max) over seeds 0 … seeds−1
+    of each metric's C_M ≺ 0 fraction on visited test-bank states (cells fitted ``steps``
+    steps), and the median of each metric's W span there."""
 
-    def column(system: str, algo: str, kind: str, model: str) -> str:
-        values = [
-            c[kind]["test"][model]
-            for key, c in cells.items()
-            if key.startswith(f"{system}/{algo}/") and kind in c
-        ]
-        if not values:
+    def values(system: str, algo: str, kind: str, figure: str) -> list[float]:
+        found = (cells.get(f"{system}/{algo}/{seed}") for seed in range(seeds))
+        return [c[kind]["test"][figure] for c in found if c and c["steps"] == steps and kind in c]
+
+    def fraction(system: str, algo: str, kind: str, model: str) -> str:
+        got = values(system, algo, kind, model)
+        if not got:
             return "–"
-        lo, med, hi = np.min(values), np.median(values), np.max(values)
-        return f"{med:.0%} ({lo:.0%}–{hi:.0%})"
+        return f"{np.median(got):.0%} ({np.min(got):.0%}–{np.max(got):.0%})"
+
+    def span(system: str, algo: str, kind: str) -> str:
+        got = values(system, algo, kind, "W_span")
+        return f"{np.median(got):.3g}" if got else "–"
 
     lines = [
         "| system | method | seeds | co-trained metric, learned / true model | fresh metric "
-        "fitted under the true model | co-trained + fit under the learned model, learned / true |",
-        "|---|---|---:|---:|---:|---:|",
+        "fitted under the true model | co-trained + fit under the learned model, learned / true "
+        "| W span: co-trained / fresh / co-trained + fit |",
+        "|---|---|---:|---:|---:|---:|---:|",
     ]
     for system in systems:
         for algo in algos:
-            seeds = sum(1 for key in cells if key.startswith(f"{system}/{algo}/"))
-            if not seeds:
+            count = len(values(system, algo, "fresh_true", "true"))
+            if not count:
                 continue
             lines.append(
-                f"| {system} | {algo} | {seeds} | {column(system, algo, 'cotrained', 'learned')} / "
-                f"{column(system, algo, 'cotrained', 'true')} "
-                f"| {column(system, algo, 'fresh_true', 'true')} "
-                f"| {column(system, algo, 'polished_learned', 'learned')} / "
-                f"{column(system, algo, 'polished_learned', 'true')} |"
+                f"| {system} | {algo} | {count} "
+                f"| {fraction(system, algo, 'cotrained', 'learned')} / "
+                f"{fraction(system, algo, 'cotrained', 'true')} "
+                f"| {fraction(system, algo, 'fresh_true', 'true')} "
+                f"| {fraction(system, algo, 'polished_learned', 'learned')} / "
+                f"{fraction(system, algo, 'polished_learned', 'true')} "
+                f"| {span(system, algo, 'cotrained')} / {span(system, algo, 'fresh_true')} / "
+                f"{span(system, algo, 'polished_learned')} |"
             )
     return lines
 
@@ -152,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
         "validation bank, under the true model. *Co-trained + fit*: CAC's metric trained "
         "further the same way, under its learned model.",
         "",
-        *summarise(cells, systems, algos),
+        *summarise(cells, systems, algos, args.seeds, args.steps),
         "",
         *(f"- {k}: {v}" for k, v in data.get("machine", {}).items()),
     ]

@@ -5,13 +5,14 @@ import json
 import pytest
 import torch
 
-from cac.certificates.ccm import ccm_residuals, closed_loop
+from cac.certificates.ccm import Residuals, ccm_residuals, closed_loop
 from cac.certificates.fit import (
     MetricFitConfig,
     feedback_metric_loss,
     fit_feedback_metric,
     fresh_metric,
 )
+from cac.certificates.losses import in_the_metric
 from cac.certificates.metric import MetricGenerator, load_metric, metric_lam
 from cac.cli import main
 from cac.sim.tracking import Observation
@@ -50,33 +51,60 @@ def test_fit_certifies_a_linear_closed_loop_that_contracts():
     assert bool((torch.linalg.eigvalsh(C_M)[:, -1] < 0).all())
 
 
-def test_fit_cannot_certify_a_loop_slower_than_the_rate():
-    """Open loop, A's eigenvalues have real part −0.25 > −λ: the mode e^{−0.25t} decays more
-    slowly than any metric of bounded condition could show at λ = 0.5, so no state is certified
-    however long the fit runs."""
+def test_no_fit_certifies_the_equilibrium_of_a_loop_slower_than_the_rate():
+    """Open loop, A's eigenvalues have real part −0.25 > −λ = −0.5. At the equilibrium x = 0,
+    ẋ = 0, so Ṁ = 0 and C_M = sym(MA) + 2λM, which no M ≻ 0 makes ≺ 0 (Lyapunov): the fitted
+    metric certifies neither the equilibrium nor, before the fit, any state. (Away from it, a
+    metric that grows along the flow can show C_M ≺ 0 pointwise: the fit may certify some.)"""
     system = Linear()
-    torch.manual_seed(0)
-    cmg = MetricGenerator.for_system(system, stochastic=False)
+    cmg = fresh_metric(system, 0)
     config = MetricFitConfig(steps=200, batch=256, lr=3e-3)
     fit = fit_feedback_metric(
         cmg, system, _states(512, 1), None, LAM, config, torch.Generator().manual_seed(2)
     )
-    assert fit.fraction_before == fit.fraction_after == 0.0
+    assert fit.fraction_before == 0.0 and fit.fraction_after < 1.0
+    origin = torch.zeros(1, 2)
+    loop = closed_loop(system, origin, origin, torch.zeros(1, 1))
+    with torch.no_grad():
+        _, rate = feedback_metric_loss(cmg.W, loop, origin, LAM, 0.05, 10.0)
+    assert float(rate) >= 2 * (LAM - 0.25) - 1e-4
 
 
-def test_fit_loss_rate_does_not_change_with_the_metrics_scale():
-    """r = λ_max(LᵀC_M L): C_M of c·W is C_M/c and L becomes √c·L, so r is the same."""
+def test_the_rate_in_the_metric_keeps_the_sign_and_ignores_a_constant_scale():
+    """in_the_metric: LᵀC_M L with W = LLᵀ is congruent to C_M (same inertia, Sylvester), and
+    for c·W the residual C_M is C_M/c while L is √c·L, so it is unchanged."""
+    generator = torch.Generator().manual_seed(0)
+    G = torch.randn(256, 3, 3, generator=generator, dtype=torch.float64)
+    W = G @ G.transpose(-1, -2) + 0.1 * torch.eye(3, dtype=torch.float64)
+    H = torch.randn(256, 3, 3, generator=generator, dtype=torch.float64)
+    C_M = H + H.transpose(-1, -2) - 1.5 * torch.eye(3, dtype=torch.float64)
+    top = torch.linalg.eigvalsh(C_M)[:, -1]
+    assert bool((top < 0).any()) and bool((top > 0).any())
+
+    def residuals(scale):
+        return Residuals(scale * W, torch.linalg.inv(scale * W), C_M / scale, None, None)
+
+    rate = torch.linalg.eigvalsh(in_the_metric(residuals(1.0)))
+    torch.testing.assert_close(torch.linalg.eigvalsh(in_the_metric(residuals(7.0))), rate)
+    assert torch.equal(rate[:, -1] < 0, top < 0)
+    # The eigenvalues are those of W·C_M.
+    WC = torch.linalg.eigvals(W @ C_M).real.sort(dim=-1).values
+    torch.testing.assert_close(WC, rate)
+
+
+def test_fit_loss_rate_is_that_of_the_residuals():
+    """feedback_metric_loss's r on a real closed loop is in_the_metric of ccm_residuals, and a
+    constant factor on W leaves it unchanged."""
     system = Linear()
-    cmg = MetricGenerator.for_system(system, stochastic=False).double()
+    cmg = fresh_metric(system, 3).double()
     x = _states(64, 4).x.double()
     loop = closed_loop(system, x, torch.zeros_like(x), torch.zeros(64, 1).double(), _gain)
     with torch.no_grad():
         _, rate = feedback_metric_loss(cmg.W, loop, x, LAM, 0.05, 1e6)
         _, scaled = feedback_metric_loss(lambda x_: 7.0 * cmg.W(x_), loop, x, LAM, 0.05, 1e6)
+        res = ccm_residuals(cmg.W, loop, x, LAM)
     torch.testing.assert_close(scaled, rate)
-    # r < 0 exactly where C_M ≺ 0 (Sylvester's law of inertia).
-    C_M = ccm_residuals(cmg.W, loop, x, LAM).C_M.detach()
-    assert torch.equal(rate < 0, torch.linalg.eigvalsh(C_M)[:, -1] < 0)
+    torch.testing.assert_close(rate, torch.linalg.eigvalsh(in_the_metric(res))[:, -1])
 
 
 def test_fresh_metric_is_drawn_from_its_seed_alone():
@@ -89,10 +117,19 @@ def test_fresh_metric_is_drawn_from_its_seed_alone():
     assert torch.equal(a.W(x), b.W(x)) and not torch.equal(a.W(x), c.W(x))
 
 
-@pytest.mark.parametrize("value", [0, -1])
-def test_fit_config_refuses_bad_steps(value):
-    with pytest.raises(ValueError, match="steps must be at least 1"):
-        MetricFitConfig(steps=value)
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("steps", 0, "steps must be at least 1"),
+        ("batch", -1, "batch must be at least 1"),
+        ("lr", 0.0, "lr must be positive"),
+        ("w_ub", float("nan"), "w_ub must be positive"),
+        ("margin", -0.1, "margin must be non-negative"),
+    ],
+)
+def test_fit_config_names_a_bad_field(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        MetricFitConfig(**{field: value})
 
 
 def test_certify_fits_a_fresh_metric_to_a_policy_and_saves_it(tmp_path, capsys):
@@ -132,3 +169,41 @@ def test_certify_without_a_metric_needs_a_fit(tmp_path, capsys):
     assert "--save-metric saves a fitted metric" in capsys.readouterr().err
     assert main(["certify", "--fit-steps", "2"]) == 2
     assert "name the system" in capsys.readouterr().err
+
+
+def test_certify_fits_a_runs_metric_under_its_model_and_leaves_the_file(tmp_path, capsys):
+    from cac.certificates.metric import save_metric
+    from cac.models.policy import GaussianPolicy, PolicyConfig, save_policy
+    from cac.systems import make_system
+
+    dyn = tmp_path / "dyn"
+    fit = ["fit-dynamics", "--system", "car", "--out", str(dyn), "--steps", "3"]
+    assert main([*fit, "--transitions", "500", "--json"]) == 0
+    capsys.readouterr()
+    metric, policy = tmp_path / "metric.pt", tmp_path / "policy.pt"
+    save_metric(metric, MetricGenerator.for_system(make_system("car")), 0.5)
+    save_policy(policy, GaussianPolicy(PolicyConfig("car")))
+    before = metric.read_bytes()
+    argv = ["certify", "--dynamics", str(dyn), "--metric", str(metric), "--policy", str(policy)]
+    argv += ["--fit-steps", "2", "--fit-states", "32", "--samples", "16"]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert f"metric fitted to the controller ({metric}, 2 steps under {dyn}" in text
+    assert "W span" in text
+    assert metric.read_bytes() == before
+    assert main([*argv, "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["metric"] == "fitted (not saved)" and report["fit"]["start"] == str(metric)
+    # Another --seed draws other states: the fit and its report differ.
+    assert main([*argv, "--json", "--seed", "1"]) == 0
+    assert json.loads(capsys.readouterr().out)["fit"] != report["fit"]
+
+
+def test_certify_fit_flags_need_a_fit(tmp_path, capsys):
+    for extra in (["--fit-states", "10"], ["--fit-lr", "0.01"]):
+        assert main(["certify", "--metric", "m.pt", *extra]) == 2
+        assert "sets the fit: give --fit-steps too" in capsys.readouterr().err
+    (tmp_path / "d").mkdir()
+    argv = ["certify", "--fit-steps", "1", "--save-metric", str(tmp_path / "d"), "--force"]
+    assert main(argv) == 2
+    assert "is a directory" in capsys.readouterr().err

@@ -205,6 +205,16 @@ def test_certify_takes_the_runs_own_rate(tmp_path, capsys):
         metric = ["--metric", str(where / "metric.pt"), "--samples", "16", "--json"]
         assert main(["certify", "--dynamics", str(c3m / "dynamics"), *metric]) == 0
         assert json.loads(capsys.readouterr().out)["lam"] == lam
+    # Outside a run, and without a recorded λ, the policy's run gives it; then 0.5.
+    outside = ["certify", "--dynamics", str(c3m / "dynamics"), "--metric", str(alone / "metric.pt")]
+    for policy, lam in ((["--policy", str(run / "policy.pt")], 0.2), ([], 0.5)):
+        assert main([*outside, *policy, "--samples", "16", "--json"]) == 0
+        assert json.loads(capsys.readouterr().out)["lam"] == lam
+    # A fresh metric fitted to a run's policy is certified at that run's rate.
+    fresh = ["certify", "--dynamics", str(run / "dynamics"), "--policy", str(run / "policy.pt")]
+    fresh += ["--fit-steps", "1", "--fit-states", "16"]
+    assert main([*fresh, "--samples", "16", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["lam"] == 0.2
 
 
 def test_lqr_run_directory_works_with_eval(tmp_path, capsys):

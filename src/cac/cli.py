@@ -188,6 +188,7 @@ def cmd_certify(args: argparse.Namespace) -> int:
     from cac.certificates.metric import load_metric, save_metric
     from cac.experiments.certify import (
         FIT_BANK,
+        FIT_STATES,
         certify,
         fit_to_controller,
         format_report,
@@ -199,11 +200,17 @@ def cmd_certify(args: argparse.Namespace) -> int:
     fitting = args.fit_steps is not None
     if args.metric is None and not fitting:
         raise ValueError("give --metric, or --fit-steps to fit a fresh metric to the controller")
+    for flag, given in (("--fit-states", args.fit_states), ("--fit-lr", args.fit_lr)):
+        if given is not None and not fitting:
+            raise ValueError(f"{flag} sets the fit: give --fit-steps too")
     if args.save_metric is not None:
         if not fitting:
             raise ValueError("--save-metric saves a fitted metric: give --fit-steps too")
-        if Path(args.save_metric).exists() and not args.force:
-            raise ValueError(f"{args.save_metric} exists; choose another path, or pass --force")
+        target = Path(args.save_metric)
+        if target.is_dir():
+            raise ValueError(f"--save-metric {target} is a directory; give a file path")
+        if target.exists() and not args.force:
+            raise ValueError(f"{target} exists; choose another --save-metric, or pass --force")
     policy = None if args.policy is None else load_feedback_policy(args.policy)
     # A policy names its system as the run does (module:Class for a user's own robot).
     policy_system = None if policy is None else system_name(policy.config.system)
@@ -211,43 +218,55 @@ def cmd_certify(args: argparse.Namespace) -> int:
     if args.dynamics is not None:
         learned = load_dynamics(args.dynamics)
     else:
-        if args.metric is not None:
+        # A fit without --dynamics is a fit under the true system, which the report says.
+        if args.metric is not None and not fitting:
             _check_true_model_run(Path(args.metric))
         name = cmg.config.system if cmg is not None else policy_system
         if name is None:
             raise ValueError("name the system: give --dynamics, --metric or --policy")
         learned = make_system(name)
-    true = make_system(learned.name)
-    metric_system = learned.name if cmg is None else cmg.config.system
-    if metric_system != learned.name or policy_system not in (None, learned.name):
+    given = [("dynamics", learned.name)] if args.dynamics is not None else []
+    if cmg is not None:
+        given.append(("metric", cmg.config.system))
+    if policy_system is not None:
+        given.append(("policy", policy_system))
+    if len({system for _, system in given}) > 1:
+        (first, system), *rest = given
+        verb = "are" if first == "dynamics" else "is"
         raise ValueError(
-            f"the dynamics are for {learned.name}, the metric for {metric_system}"
-            + (f", the policy for {policy.config.system}" if policy else "")
+            ", ".join([f"the {first} {verb} for {system}", *(f"the {w} for {n}" for w, n in rest)])
         )
+    true = make_system(learned.name)
     lam = args.lam if args.lam is not None else _recorded_lam(args.metric, args.policy)
     fit = None
     if fitting:
-        config = MetricFitConfig(steps=args.fit_steps)
+        config = MetricFitConfig(
+            steps=args.fit_steps, **({} if args.fit_lr is None else {"lr": args.fit_lr})
+        )
+        states = FIT_STATES if args.fit_states is None else args.fit_states
+        start = args.metric or "fresh"
         if cmg is None:
             cmg = fresh_metric(true, args.seed)
-        fit = fit_to_controller(learned, true, cmg, policy, lam, config, args.fit_states, args.seed)
+        fit = fit_to_controller(learned, true, cmg, policy, lam, config, states, args.seed)
+        fit_record = {
+            **asdict(fit),
+            "bank": FIT_BANK,
+            "model": "true system" if args.dynamics is None else str(args.dynamics),
+            "start": start,
+            "seed": args.seed,
+            "lr": config.lr,
+        }
         if args.save_metric is not None:
-            save_metric(args.save_metric, cmg, lam, {"fitted_to": args.policy})
+            save_metric(args.save_metric, cmg, lam, {"fitted_to": args.policy, "fit": fit_record})
     assert cmg is not None  # loaded, or made for the fit
     report = certify(learned, true, cmg, policy, lam, args.samples, args.seed)
     report.update(
         dynamics="true system" if args.dynamics is None else str(args.dynamics),
-        metric=args.metric,
+        metric=args.metric if fit is None else args.save_metric or "fitted (not saved)",
         policy=args.policy,
     )
     if fit is not None:
-        report["fit"] = {
-            **asdict(fit),
-            "bank": FIT_BANK,
-            "model": report["dynamics"],
-            "start": args.metric or "fresh",
-            "saved_to": args.save_metric,
-        }
+        report["fit"] = {**fit_record, "saved_to": args.save_metric}
     if args.out:
         write_json(Path(args.out), report)
     if args.json:
@@ -279,9 +298,10 @@ def _check_true_model_run(path: Path) -> None:
 
 def _recorded_lam(metric: str | None, policy: str | None) -> float:
     """The contraction rate to certify at: the one the metric was trained at, as its file
-    records it; else as the run's config gives it (C3M's own, CAC's otherwise), the run being
-    the metric's (files saved before λ was recorded) or, without a metric, the policy's; else
-    0.5. A run's config that does not load is an error that names it."""
+    records it; else as a run's config gives it (C3M's own, CAC's otherwise; for a PPO run the
+    rate CAC of its preset would use), the metric's run first (files saved before λ was
+    recorded), then the policy's; else 0.5. A run's config that does not load is an error that
+    names it."""
     from cac.certificates.metric import metric_lam
     from cac.rundir import RunPaths
     from cac.runs import load_run_config
@@ -290,14 +310,14 @@ def _recorded_lam(metric: str | None, policy: str | None) -> float:
         recorded = metric_lam(metric)
         if recorded is not None:
             return recorded
-    source = metric if metric is not None else policy
-    if source is None:
-        return 0.5
-    run_dir = Path(source).parent
-    if not RunPaths.of(run_dir).config.is_file():
-        return 0.5
-    config = load_run_config(run_dir)
-    return (config.c3m if config.algo == "c3m" else config.cac).ccm.lam
+    for source in (metric, policy):
+        if source is None:
+            continue
+        run_dir = Path(source).parent
+        if RunPaths.of(run_dir).config.is_file():
+            config = load_run_config(run_dir)
+            return (config.c3m if config.algo == "c3m" else config.cac).ccm.lam
+    return 0.5
 
 
 def _parse_overrides(pairs: Sequence[str]) -> dict[str, object]:
@@ -778,9 +798,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("certify", help="check the CCM conditions of a metric on held-out states")
     p.add_argument(
         "--dynamics",
-        help="directory written by fit-dynamics (a run's dynamics/); without it the metric's "
-        "own system stands in for the learned model (a run with cac.true_model, or a metric "
-        "outside any run)",
+        help="directory written by fit-dynamics (a run's dynamics/); without it the true "
+        "system of the metric (or of the policy) stands in for the learned model: for a run "
+        "with cac.true_model, a metric outside any run, or a fit under the true system",
     )
     p.add_argument(
         "--metric",
@@ -791,7 +811,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--lam",
         type=_positive_float,
         help="contraction rate λ > 0 (default: the λ the metric was trained at, as "
-        "metric.pt records it or, for an older file, its run's config.json beside it; else 0.5)",
+        "metric.pt records it; else the config.json of the metric's run, then of the policy's "
+        "run; else 0.5)",
     )
     p.add_argument("--samples", type=_positive_int, default=2048, help="states per set")
     p.add_argument("--seed", type=_seed, default=0, help="random seed of the sampled states")
@@ -806,8 +827,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--fit-states",
         type=_positive_int,
-        default=8192,
-        help="visited validation-bank states the fit uses",
+        help="visited validation-bank states the fit uses (default: 8192)",
+    )
+    p.add_argument(
+        "--fit-lr", type=_positive_float, help="the fit's Adam learning rate (default: 1e-3)"
     )
     p.add_argument("--save-metric", help="write the fitted metric to this file")
     p.add_argument("--force", action="store_true", help="let --save-metric replace a file")

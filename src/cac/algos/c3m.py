@@ -14,7 +14,7 @@ import torch
 from cac.algos.base import Generators, RolloutAlgorithm, check_trained_for
 from cac.algos.config import TrainConfig
 from cac.certificates.ccm import closed_loop
-from cac.certificates.losses import ccm_loss
+from cac.certificates.losses import CMG_GRAD_CLIP, ccm_loss
 from cac.certificates.metric import MetricGenerator, save_metric
 from cac.models.c3m import C3MController, C3MNetConfig, load_c3m, save_c3m
 from cac.rl.ppo import flatten
@@ -70,7 +70,7 @@ class C3MAlgorithm(RolloutAlgorithm):
             self.optimiser.zero_grad(set_to_none=True)
             loss.total.backward()
             params = [*self.policy.parameters(), *self.cmg.parameters()]
-            torch.nn.utils.clip_grad_norm_(params, 10.0)
+            torch.nn.utils.clip_grad_norm_(params, CMG_GRAD_CLIP)
             self.optimiser.step()
             parts = {f"c3m_{k}": float(v.detach()) for k, v in loss.parts.items()}
             parts["c3m_loss"] = float(loss.total.detach())

@@ -24,7 +24,8 @@ from cac.certificates.ccm import (
     feedback_jacobian,
     feedback_terms,
 )
-from cac.certificates.losses import ccm_loss
+from cac.certificates.fit import reshuffled_batches
+from cac.certificates.losses import CMG_GRAD_CLIP, ccm_loss
 from cac.certificates.metric import (
     MetricGenerator,
     constant_metric,
@@ -149,15 +150,13 @@ class CACAlgorithm(PPOAlgorithm):
         if c.cmg_sampling == "shuffle":
             # The policy and the model are frozen for the phase: one closed loop serves all steps.
             frozen = closed_loop(learned, *obs[:3], self.policy.mean, obs.t).detached()
-        order, cursor = torch.empty(0, dtype=torch.long), 0
+        batches = reshuffled_batches(size, batch, generator)
         parts: dict[str, float] = {}
         for _ in range(steps):
             if frozen is None:
                 idx = torch.randint(size, (batch,), generator=generator)
             else:
-                if cursor + batch > order.shape[0]:
-                    order, cursor = torch.randperm(size, generator=generator), 0
-                idx, cursor = order[cursor : cursor + batch], cursor + batch
+                idx = next(batches)
             x, x_ref, u_ref, t = (f[idx] for f in obs)
             if frozen is None:
                 loop = closed_loop(learned, x, x_ref, u_ref, self.policy.mean, t).detached()
@@ -184,7 +183,7 @@ class CACAlgorithm(PPOAlgorithm):
                 raise RuntimeError("the CMG loss became non-finite; lower cac.cmg_lr")
             self.cmg_optimiser.zero_grad(set_to_none=True)
             loss.total.backward()
-            torch.nn.utils.clip_grad_norm_(self.cmg.parameters(), 10.0)
+            torch.nn.utils.clip_grad_norm_(self.cmg.parameters(), CMG_GRAD_CLIP)
             self.cmg_optimiser.step()
             self.cmg_steps += 1
             self.cmg_samples += x.shape[0]

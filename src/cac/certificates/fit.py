@@ -5,40 +5,41 @@ last trained on rollouts of earlier policies. Here the policy and the model are 
 the metric learns, on states the policy visits, so the question asked is the certificate's own:
 does *some* metric make C_M ≺ 0 (Eq. 3) along this closed loop? Any trained controller can be
 asked (PPO's and C3M's too), which is what separates a policy that contracts from a metric
-that fails to show it.
+that fails to show it. Only C_M is fitted: C_W1 and C_W2 (Eq. 4–5) ask that *every* gain be
+certifiable, which says nothing about this one.
 
-The loss is scale-free: C_M is taken in the metric, LᵀC_M L with W = LLᵀ, whose eigenvalues are
-those of W·C_M, the rates (d/dt δxᵀMδx)/(δxᵀMδx) + 2λ along the generalised eigenvectors (in
-1/s, whatever the scale of M); its sign, and so the certificate, is that of C_M (Sylvester's
-law of inertia). L_PD(w_ub·I − W) keeps W bounded, as in Eq. (9).
+The loss is relu(r + ε) + L_PD(w_ub·I − W), r the largest eigenvalue of C_M taken in the metric
+(:func:`~cac.certificates.losses.in_the_metric`, a rate in 1/s): r < 0 iff C_M ≺ 0, and no
+constant rescaling of W changes it. A factor c(x) that grows along the flow does lower r (by
+ċ/c), and within W's bounds a metric can borrow rate that way for a while, so a fraction of
+states with C_M ≺ 0 is a pointwise diagnostic, not a proof that the loop contracts; the
+report's ``W_span`` says how far the metric stretches over the states.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
 from cac.certificates.ccm import ClosedLoop, FeedbackFn, ccm_residuals, closed_loop
-from cac.certificates.losses import l_pd
+from cac.certificates.losses import CMG_GRAD_CLIP, in_the_metric, l_pd
 from cac.certificates.metric import MetricFn, MetricGenerator
 from cac.sim.tracking import Observation
 from cac.systems.base import ControlAffineSystem
-
-GRAD_CLIP = 10.0
-"""Gradient-norm clip of every step (as the CMG's in CAC)."""
 
 
 @dataclass(frozen=True)
 class MetricFitConfig:
     """How the metric is fitted: Adam on minibatches of the fixed states."""
 
-    steps: int = 2000
+    steps: int = 1000
     batch: int = 1024
     lr: float = 1e-3
     margin: float = 0.05
-    """ε (1/s): λ_max(W·C_M) ≤ −ε is asked for, not merely < 0."""
+    """ε (1/s): r ≤ −ε is asked for, not merely r < 0."""
     w_ub: float = 10.0
     """Soft upper bound W ≼ w_ub·I."""
 
@@ -46,18 +47,17 @@ class MetricFitConfig:
         for name in ("steps", "batch"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if not self.lr > 0:
-            raise ValueError(f"lr must be positive, got {self.lr}")
+        for name in ("lr", "w_ub"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if not self.margin >= 0:
             raise ValueError(f"margin must be non-negative, got {self.margin}")
-        if not self.w_ub > 0:
-            raise ValueError(f"w_ub must be positive, got {self.w_ub}")
 
 
 @dataclass(frozen=True)
 class MetricFit:
-    """What the fit did: its steps, and its loss and C_M ≺ 0 fraction on the fitted states
-    before and after."""
+    """What the fit did: its steps and states, and on those states its loss and C_M ≺ 0
+    fraction before and after."""
 
     steps: int
     states: int
@@ -65,6 +65,17 @@ class MetricFit:
     loss_after: float
     fraction_before: float
     fraction_after: float
+
+
+def reshuffled_batches(size: int, batch: int, generator: torch.Generator) -> Iterator[Tensor]:
+    """Indices of ``batch`` of ``size`` items, endlessly: each pass a new permutation drawn from
+    ``generator`` when the next batch is asked for, the remainder of a pass dropped."""
+    order, cursor = torch.empty(0, dtype=torch.long), 0
+    while True:
+        if cursor + batch > order.shape[0]:
+            order, cursor = torch.randperm(size, generator=generator), 0
+        yield order[cursor : cursor + batch]
+        cursor += batch
 
 
 def fresh_metric(system: ControlAffineSystem, seed: int) -> MetricGenerator:
@@ -78,12 +89,10 @@ def fresh_metric(system: ControlAffineSystem, seed: int) -> MetricGenerator:
 def feedback_metric_loss(
     W_fn: MetricFn, loop: ClosedLoop, x: Tensor, lam: float, margin: float, w_ub: float
 ) -> tuple[Tensor, Tensor]:
-    """Per-state loss relu(r + ε) + L_PD(w_ub·I − W) (eigenvalue form), and r, where
-    r = λ_max(LᵀC_M L), W = LLᵀ, is the worst rate of C_M taken in the metric (r < 0 iff
-    C_M ≺ 0; r does not change when W is scaled): x: (N, n) → (N,), (N,)."""
+    """Per-state loss relu(r + ε) + L_PD(w_ub·I − W) (eigenvalue form), and r, the largest
+    eigenvalue of C_M taken in the metric (r < 0 iff C_M ≺ 0): x: (N, n) → (N,), (N,)."""
     res = ccm_residuals(W_fn, loop, x, lam)
-    L = torch.linalg.cholesky(res.W)
-    rate = torch.linalg.eigvalsh(L.transpose(-1, -2) @ res.C_M @ L)[..., -1]
+    rate = torch.linalg.eigvalsh(in_the_metric(res))[..., -1]
     eye = torch.eye(x.shape[-1], dtype=x.dtype)
     return torch.relu(rate + margin) + l_pd(w_ub * eye - res.W, "eigen"), rate
 
@@ -100,8 +109,8 @@ def fit_feedback_metric(
     """Train ``cmg``'s mean metric in place so that C_M ≺ 0 at rate λ along the closed loop of
     ``model`` and the frozen ``feedback`` (None: δu = 0) at ``states`` (fields (P, ·)).
 
-    The model's terms and the feedback's u and K are computed once; each step draws a
-    minibatch by reshuffling ``generator``'s permutation of the P states.
+    The model's terms and the feedback's u and K are computed once; the minibatches come from
+    :func:`reshuffled_batches` of ``generator``.
     """
     x, x_ref, u_ref, t = (field.float() for field in states)
     size = x.shape[0]
@@ -110,24 +119,21 @@ def fit_feedback_metric(
     def evaluate() -> tuple[float, float]:
         with torch.no_grad():
             loss, rate = feedback_metric_loss(cmg.W, loop, x, lam, config.margin, config.w_ub)
-        return float(loss.detach().mean()), float((rate < 0).float().mean())
+        return float(loss.mean()), float((rate < 0).float().mean())
 
     loss_before, fraction_before = evaluate()
     optimiser = torch.optim.Adam(cmg.parameters(), lr=config.lr)
-    batch = min(config.batch, size)
-    order, cursor = torch.empty(0, dtype=torch.long), 0
+    batches = reshuffled_batches(size, min(config.batch, size), generator)
     for _ in range(config.steps):
-        if cursor + batch > order.shape[0]:
-            order, cursor = torch.randperm(size, generator=generator), 0
-        idx, cursor = order[cursor : cursor + batch], cursor + batch
+        idx = next(batches)
         part = ClosedLoop(*(term[idx] for term in loop))
         loss, _ = feedback_metric_loss(cmg.W, part, x[idx], lam, config.margin, config.w_ub)
         total = loss.mean()
         if not torch.isfinite(total):
-            raise RuntimeError("the metric fit's loss became non-finite; lower its lr")
+            raise RuntimeError("the metric fit's loss became non-finite; lower its lr (--fit-lr)")
         optimiser.zero_grad(set_to_none=True)
         total.backward()
-        torch.nn.utils.clip_grad_norm_(cmg.parameters(), GRAD_CLIP)
+        torch.nn.utils.clip_grad_norm_(cmg.parameters(), CMG_GRAD_CLIP)
         optimiser.step()
     loss_after, fraction_after = evaluate()
     return MetricFit(config.steps, size, loss_before, loss_after, fraction_before, fraction_after)

@@ -66,6 +66,20 @@ class CCMLossConfig:
             raise ValueError(f"pd_directions must be at least 1, got {self.pd_directions}")
 
 
+CMG_GRAD_CLIP = 10.0
+"""Gradient-norm clip of every step that trains a metric (CAC's CMG, C3M, a fitted metric)."""
+
+
+def in_the_metric(res: Residuals) -> Tensor:
+    """C_M taken in the metric, LᵀC_M L with W = LLᵀ: (N, n, n), symmetric. Its eigenvalues are
+    those of W·C_M, the rates (d/dt δxᵀMδx)/(δxᵀMδx) + 2λ along the generalised eigenvectors
+    (1/s), unchanged when W is multiplied by a constant (not by a factor c(x), which adds
+    −ċ/c); their signs are those of C_M's (Sylvester's law of inertia)."""
+    L = torch.linalg.cholesky(res.W)
+    C = L.transpose(-1, -2) @ res.C_M @ L
+    return 0.5 * (C + C.transpose(-1, -2))
+
+
 def l_pd(
     A: Tensor,
     form: PDForm = "random",
@@ -134,10 +148,7 @@ def ccm_loss(
     # The terms are drawn and summed in Eq. (9)'s order. A driftless system skips pd_W1's
     # draw, so with the random-direction forms (pd_form "random", "c3m") the later terms'
     # directions differ from those of the same generator on a system with drift.
-    C_M = res.C_M
-    if config.relative_C_M:
-        L = torch.linalg.cholesky(res.W)
-        C_M = L.transpose(-1, -2) @ C_M @ L
+    C_M = in_the_metric(res) if config.relative_C_M else res.C_M
     parts = {"pd_M": pd(-C_M - config.margin * eye_n)}
     if not driftless:
         norms = torch.linalg.matrix_norm(res.C_W2)

@@ -57,6 +57,8 @@ def condition_stats(
     """Fractions of states where C_M ≺ 0 (at λ and at λ/10) and C_W1 ≺ 0 hold, their largest
     eigenvalues, ‖C_W2‖, and how often the closed loop's Jacobian A + BK has all eigenvalues'
     real parts below −λ. ``conditions`` names those that apply (C_M alone without drift).
+    ``W_span``: max over states of λ_max(W) ÷ min of λ_min(W), how far the metric stretches (a
+    metric that varies a lot can show C_M ≺ 0 pointwise by growing along the flow).
 
     ``C_M_attainable_fraction``: states where *some* gain K would make C_M ≺ 0 at λ with this
     metric and this control u. The part of C_M along the columns of W·B⊥, which span the null
@@ -76,6 +78,7 @@ def condition_stats(
     gain_free = res.W @ loop.B_perp  # (N, n, n − m)
     top_free = largest(gain_free.transpose(-1, -2) @ res.C_M @ gain_free)
     w2 = torch.linalg.matrix_norm(res.C_W2).sum(-1)
+    W_eig = torch.linalg.eigvalsh(res.W)
     rate = closed_loop_rate(loop)
     return {
         "states": int(x.shape[0]),
@@ -89,4 +92,5 @@ def condition_stats(
         "C_W2_fro": _quantiles(w2),
         "closed_loop_contracting_fraction": float((rate < -lam).float().mean()),
         "closed_loop_max_real_eig": _quantiles(rate),
+        "W_span": float(W_eig[:, -1].max() / W_eig[:, 0].min()),
     }

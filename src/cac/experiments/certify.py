@@ -51,6 +51,8 @@ def trajectory_states(
 
 FIT_BANK = "validation"
 """The bank whose visited states a metric is fitted on: not the test bank it is reported on."""
+FIT_STATES = 8192
+"""Visited states a metric is fitted on, by default."""
 
 
 def fit_to_controller(
@@ -60,12 +62,13 @@ def fit_to_controller(
     policy: GaussianPolicy | C3MController | None,
     lam: float,
     config: MetricFitConfig,
-    states: int = 8192,
+    states: int = FIT_STATES,
     seed: int = 0,
 ) -> MetricFit:
     """Fit ``cmg``'s mean metric in place to the frozen controller (δu = 0 without a policy)
-    under ``model``, on ``states`` states the controller visits on the validation bank of the
-    ``true`` system (the simulator); the fit's minibatches are drawn from ``seed``."""
+    under ``model``, on up to ``states`` states the controller visits on the validation bank of
+    the ``true`` system (the simulator); the states and the minibatches are drawn from
+    ``seed``."""
     fit_states = trajectory_states(true, policy, states, seed, FIT_BANK)
     feedback = None if policy is None else policy.mean
     generator = torch.Generator().manual_seed(seed)
@@ -129,7 +132,7 @@ def format_report(report: dict[str, Any]) -> str:
     lines.append(
         f"{'states':<11}{'model':<9}{'C_M≺0':>7}{'@λ/10':>7}{'any K':>7}{'loop<−λ':>8}"
         f"{'C_W1≺0':>8}"
-        f"{'λmax C_M med/p95':>22}{'λmax C_W1 med/p95':>22}{'‖C_W2‖ med/p95':>20}"
+        f"{'λmax C_M med/p95':>22}{'λmax C_W1 med/p95':>22}{'‖C_W2‖ med/p95':>20}{'W span':>8}"
     )
     for set_name in ("uniform", "trajectory"):
         for model_name, s in report[set_name].items():
@@ -141,11 +144,12 @@ def format_report(report: dict[str, Any]) -> str:
                 f"{s['closed_loop_contracting_fraction']:>8.1%}"
                 f"{s['C_W1_negative_fraction']:>8.1%}"
                 f"{m['median']:>11.3g}/{m['p95']:<10.3g}{w1['median']:>11.3g}/{w1['p95']:<10.3g}"
-                f"{w2['median']:>9.3g}/{w2['p95']:<10.3g}"
+                f"{w2['median']:>9.3g}/{w2['p95']:<10.3g}{s['W_span']:>8.3g}"
             )
     lines.append(
         "C_M≺0 at λ and at λ/10; any K: states where some gain would make C_M ≺ 0 with this "
         "metric and control (Finsler's lemma); loop<−λ: states where every eigenvalue of the "
-        "closed loop's Jacobian A + BK has real part below −λ"
+        "closed loop's Jacobian A + BK has real part below −λ; W span: max λ_max(W) ÷ min λ_min(W) "
+        "over the states"
     )
     return "\n".join(lines)

@@ -165,8 +165,11 @@ def test_certify_report_with_and_without_policy(tmp_path, capsys):
             s = report[states][model]
             assert s["states"] == 64 and 0 <= s["C_M_negative_fraction"] <= 1
             assert s["C_W1_max_eig"]["median"] <= s["C_W1_max_eig"]["p95"]
-    assert main([*base, "--policy", str(tmp_path / "policy.pt"), "--samples", "32"]) == 0
-    assert "controller: policy mean" in capsys.readouterr().out
+    policy = ["--policy", str(tmp_path / "policy.pt"), "--samples", "32", "--episodes", "4"]
+    assert main([*base, *policy]) == 0
+    text = capsys.readouterr().out
+    assert "controller: policy mean" in text
+    assert "4 whole test-bank episodes, true model, euclidean: realised rate" in text
 
     save_metric(tmp_path / "pvtol.pt", MetricGenerator.for_system(make_system("pvtol")))
     assert main(["certify", "--dynamics", str(dyn), "--metric", str(tmp_path / "pvtol.pt")]) == 2

@@ -140,15 +140,19 @@ def test_certify_fits_a_fresh_metric_to_a_policy_and_saves_it(tmp_path, capsys):
     saved = tmp_path / "fitted.pt"
     argv = ["certify", "--policy", str(policy), "--fit-steps", "3", "--fit-states", "64"]
     argv += ["--samples", "32", "--lam", "0.3", "--save-metric", str(saved), "--json"]
+    argv += ["--episodes", "5"]
     assert main(argv) == 0
     report = json.loads(capsys.readouterr().out)
     fit = report["fit"]
     assert (fit["steps"], fit["states"], fit["bank"]) == (3, 64, "validation")
     assert fit["start"] == "fresh" and report["dynamics"] == "true system"
     assert report["trajectory"]["true"]["states"] == 32
+    assert report["episodes"]["episodes"] == 5
+    assert set(report["episodes"]) == {"episodes", "euclidean", "metric"}
     assert load_metric(saved).config.system == "car" and metric_lam(saved) == 0.3
     # The saved metric is the one certified: certifying it again gives the same fractions.
     again = ["certify", "--metric", str(saved), "--policy", str(policy), "--samples", "32"]
+    again += ["--episodes", "5"]
     assert main([*again, "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["trajectory"] == report["trajectory"]
     # Nothing is overwritten without --force.
@@ -185,7 +189,7 @@ def test_certify_fits_a_runs_metric_under_its_model_and_leaves_the_file(tmp_path
     save_policy(policy, GaussianPolicy(PolicyConfig("car")))
     before = metric.read_bytes()
     argv = ["certify", "--dynamics", str(dyn), "--metric", str(metric), "--policy", str(policy)]
-    argv += ["--fit-steps", "2", "--fit-states", "32", "--samples", "16"]
+    argv += ["--fit-steps", "2", "--fit-states", "32", "--samples", "16", "--episodes", "0"]
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert f"metric fitted to the controller ({metric}, 2 steps under {dyn}" in text
@@ -207,3 +211,41 @@ def test_certify_fit_flags_need_a_fit(tmp_path, capsys):
     argv = ["certify", "--fit-steps", "1", "--save-metric", str(tmp_path / "d"), "--force"]
     assert main(argv) == 2
     assert "is a directory" in capsys.readouterr().err
+
+
+def test_realised_contraction_of_a_constant_linear_loop_is_that_of_its_exponential():
+    """u = −K(x − x*) on ẋ = Ax + Bu: the Jacobian is J = A − BK at every state, so over T
+    steps Φ_T = exp(T·dt·J) and the realised rates are −ln σ_max(exp(T·dt·J)) / (T·dt),
+    Euclidean, and with a constant W = LLᵀ, −ln σ_max(L⁻¹ exp(T·dt·J) L) / (T·dt)."""
+    from cac.certificates.statistics import realised_contraction
+
+    system, dt = Linear(), 0.05
+    steps = torch.tensor([40, 7, 25])
+    E, K = 3, 41
+    x = (torch.rand(E, K, 2, generator=torch.Generator().manual_seed(0)) - 0.5) * 4
+    trajectory = Observation(x, torch.zeros_like(x), torch.zeros(E, K, 1), torch.zeros(E, K, 1))
+    W0 = torch.tensor([[2.0, 0.3], [0.3, 1.0]])
+
+    class Constant:
+        def W(self, x_):
+            return W0.expand(x_.shape[0], 2, 2)
+
+    report = realised_contraction(system, Constant(), trajectory, steps, _gain, dt, 0.5)
+    J = (Linear.A - Linear.constant_B @ K0.double()).float()
+    L = torch.linalg.cholesky(W0)
+    euclid, metric = [], []
+    for T in steps.tolist():
+        Phi = torch.linalg.matrix_exp(T * dt * J)
+        euclid.append(-torch.log(torch.linalg.matrix_norm(Phi, ord=2)) / (T * dt))
+        gain = torch.linalg.solve(L, Phi @ L)
+        metric.append(-torch.log(torch.linalg.matrix_norm(gain, ord=2)) / (T * dt))
+    for name, rates in (("euclidean", euclid), ("metric", metric)):
+        rates = torch.stack(rates)
+        got = report[name]
+        torch.testing.assert_close(
+            torch.tensor(got["rate_median"]), rates.median(), atol=1e-4, rtol=1e-4
+        )
+        assert got["fraction_at_lam"] == float((rates >= 0.5).float().mean())
+    assert report["episodes"] == 3
+    with pytest.raises(ValueError, match="at least one step and its final state"):
+        realised_contraction(system, None, trajectory, torch.tensor([41, 1, 1]), _gain, dt, 0.5)

@@ -171,9 +171,9 @@ def test_certify_takes_the_runs_own_rate(tmp_path, capsys):
     _train(tmp_path, "run", **{"cac.ccm.lam": 0.2}).train()
     run = tmp_path / "run"
     argv = ["certify", "--dynamics", str(run / "dynamics"), "--metric", str(run / "metric.pt")]
-    assert main([*argv, "--samples", "16", "--json"]) == 0
+    assert main([*argv, "--samples", "16", "--episodes", "0", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["lam"] == 0.2
-    assert main([*argv, "--samples", "16", "--lam", "0.3", "--json"]) == 0
+    assert main([*argv, "--samples", "16", "--episodes", "0", "--lam", "0.3", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["lam"] == 0.3
     # C3M's metric is certified at C3M's rate, not at CAC's section of the same config.
     c3m = tmp_path / "c3m"
@@ -181,11 +181,12 @@ def test_certify_takes_the_runs_own_rate(tmp_path, capsys):
     assert main([*train, "--set", "c3m.ccm.lam=0.3", "--out", str(c3m), "--json"]) == 0
     capsys.readouterr()
     argv = ["certify", "--dynamics", str(c3m / "dynamics"), "--metric", str(c3m / "metric.pt")]
-    assert main([*argv, "--samples", "16", "--json"]) == 0
+    assert main([*argv, "--samples", "16", "--episodes", "0", "--json"]) == 0
     open_loop = json.loads(capsys.readouterr().out)
     assert open_loop["lam"] == 0.3
     # Its controller is certified as a PPO or CAC actor is: on the states it visits, with its K.
-    assert main([*argv, "--policy", str(c3m / "policy.pt"), "--samples", "16", "--json"]) == 0
+    closed_loop = ["--policy", str(c3m / "policy.pt"), "--samples", "16", "--episodes", "0"]
+    assert main([*argv, *closed_loop, "--json"]) == 0
     closed = json.loads(capsys.readouterr().out)
     assert closed["controller"] == "policy mean" and open_loop["controller"].startswith("open")
     assert closed["trajectory"] != open_loop["trajectory"]
@@ -195,25 +196,26 @@ def test_certify_takes_the_runs_own_rate(tmp_path, capsys):
     alone.mkdir()
     shutil.copy(c3m / "metric.pt", alone / "metric.pt")
     argv = ["certify", "--dynamics", str(c3m / "dynamics"), "--metric", str(alone / "metric.pt")]
-    assert main([*argv, "--samples", "16", "--json"]) == 0
+    assert main([*argv, "--samples", "16", "--episodes", "0", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["lam"] == 0.3
     # A file saved before λ was recorded: its run's config gives it, or 0.5 outside a run.
     payload = torch.load(c3m / "metric.pt", weights_only=True)
     del payload["extra"]["lam"]
     for where, lam in ((c3m, 0.3), (alone, 0.5)):
         torch.save(payload, where / "metric.pt")
-        metric = ["--metric", str(where / "metric.pt"), "--samples", "16", "--json"]
+        metric = ["--metric", str(where / "metric.pt"), "--samples", "16", "--episodes", "0"]
+        metric.append("--json")
         assert main(["certify", "--dynamics", str(c3m / "dynamics"), *metric]) == 0
         assert json.loads(capsys.readouterr().out)["lam"] == lam
     # Outside a run, and without a recorded λ, the policy's run gives it; then 0.5.
     outside = ["certify", "--dynamics", str(c3m / "dynamics"), "--metric", str(alone / "metric.pt")]
     for policy, lam in ((["--policy", str(run / "policy.pt")], 0.2), ([], 0.5)):
-        assert main([*outside, *policy, "--samples", "16", "--json"]) == 0
+        assert main([*outside, *policy, "--samples", "16", "--episodes", "0", "--json"]) == 0
         assert json.loads(capsys.readouterr().out)["lam"] == lam
     # A fresh metric fitted to a run's policy is certified at that run's rate.
     fresh = ["certify", "--dynamics", str(run / "dynamics"), "--policy", str(run / "policy.pt")]
     fresh += ["--fit-steps", "1", "--fit-states", "16"]
-    assert main([*fresh, "--samples", "16", "--json"]) == 0
+    assert main([*fresh, "--samples", "16", "--episodes", "0", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["lam"] == 0.2
 
 

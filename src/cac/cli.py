@@ -259,7 +259,7 @@ def cmd_certify(args: argparse.Namespace) -> int:
         if args.save_metric is not None:
             save_metric(args.save_metric, cmg, lam, {"fitted_to": args.policy, "fit": fit_record})
     assert cmg is not None  # loaded, or made for the fit
-    report = certify(learned, true, cmg, policy, lam, args.samples, args.seed)
+    report = certify(learned, true, cmg, policy, lam, args.samples, args.seed, args.episodes)
     report.update(
         dynamics="true system" if args.dynamics is None else str(args.dynamics),
         metric=args.metric if fit is None else args.save_metric or "fitted (not saved)",
@@ -612,6 +612,13 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be at least 0, got {value}")
+    return value
+
+
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -816,6 +823,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--samples", type=_positive_int, default=2048, help="states per set")
     p.add_argument("--seed", type=_seed, default=0, help="random seed of the sampled states")
+    p.add_argument(
+        "--episodes",
+        type=_non_negative_int,
+        default=100,
+        help="whole test-bank episodes (one per reference) over which the contraction the "
+        "loop realises is measured, Euclidean and in the metric (0: none)",
+    )
     p.add_argument(
         "--fit-steps",
         type=_positive_int,

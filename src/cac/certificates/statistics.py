@@ -94,3 +94,54 @@ def condition_stats(
         "closed_loop_max_real_eig": _quantiles(rate),
         "W_span": float(W_eig[:, -1].max() / W_eig[:, 0].min()),
     }
+
+
+def realised_contraction(
+    model: ControlAffineSystem,
+    cmg: MetricGenerator | None,
+    trajectory: Observation,
+    steps: Tensor,
+    policy: FeedbackFn | None,
+    dt: float,
+    lam: float,
+) -> dict[str, Any]:
+    """The contraction the closed loop realises over whole episodes, which a pointwise
+    C_M ≺ 0 only bounds: the variational equation δẋ = (A + BK)δx integrated along each
+    episode (the Jacobian held over a step, Φₖ₊₁ = exp(dt·Jₖ)Φₖ), then its worst-case gain
+    over the episode, Euclidean σ_max(Φ_T) and in the metric σ_max(L_T⁻¹Φ_T L₀) with W = LLᵀ
+    (‖δx‖_M = ‖L⁻¹δx‖). The realised rate is −ln(gain) / (T·dt); C_M ≺ 0 at every state of
+    an episode guarantees at least λ in the metric (the Euclidean rate needs no metric).
+
+    trajectory: fields (E, K, ·), the observations at the K ≥ max(steps) + 1 steps of E
+    episodes; steps: (E,) the controller's steps T in each (T ≥ 1). Returns the rates' median
+    and 5th percentile, and the fraction of episodes at λ or faster, Euclidean and, with
+    ``cmg``, in its metric.
+    """
+    x, x_ref, u_ref, t = (field.float() for field in trajectory)
+    E, n = x.shape[0], x.shape[-1]
+    if int(steps.min()) < 1 or x.shape[1] <= int(steps.max()):
+        raise ValueError("every episode needs at least one step and its final state")
+    Phi = torch.eye(n).expand(E, n, n).clone()
+    for k in range(int(steps.max())):
+        loop = closed_loop(model, x[:, k], x_ref[:, k], u_ref[:, k], policy, t[:, k]).detached()
+        step = torch.linalg.matrix_exp(dt * (loop.A + loop.B @ loop.K))
+        Phi = torch.where((k < steps)[:, None, None], step @ Phi, Phi)
+    duration = steps.float() * dt
+
+    def figures(gain: Tensor) -> dict[str, Any]:
+        rate = -torch.log(gain) / duration
+        low = torch.quantile(rate.double(), 0.05)
+        return {
+            "rate_median": float(rate.median()),
+            "rate_p05": float(low),
+            "fraction_at_lam": float((rate >= lam).float().mean()),
+        }
+
+    report = {"episodes": E, "euclidean": figures(torch.linalg.matrix_norm(Phi, ord=2))}
+    if cmg is not None:
+        with torch.no_grad():
+            first = torch.linalg.cholesky(cmg.W(x[:, 0]))
+            last = torch.linalg.cholesky(cmg.W(x[torch.arange(E), steps]))
+            gain = torch.linalg.solve_triangular(last, Phi @ first, upper=False)
+        report["metric"] = figures(torch.linalg.matrix_norm(gain, ord=2))
+    return report

@@ -13,12 +13,18 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torch import Tensor
 
 from cac.certificates.fit import MetricFit, MetricFitConfig, fit_feedback_metric
 from cac.certificates.metric import MetricGenerator
-from cac.certificates.statistics import condition_stats, conditions, uniform_states
+from cac.certificates.statistics import (
+    condition_stats,
+    conditions,
+    realised_contraction,
+    uniform_states,
+)
 from cac.checkpoints import saved_kind
-from cac.eval.banks import make_bank
+from cac.eval.banks import EvalBank, make_bank
 from cac.eval.controllers import OpenLoop
 from cac.eval.harness import rollout, visited_states
 from cac.models.c3m import C3MController, load_c3m
@@ -55,6 +61,32 @@ FIT_STATES = 8192
 """Visited states a metric is fitted on, by default."""
 
 
+def episode_trajectories(
+    system: ControlAffineSystem,
+    policy: GaussianPolicy | C3MController | None,
+    episodes: int,
+    bank_name: str = "test",
+) -> tuple[Observation, Tensor]:
+    """The controller's whole episodes on up to ``episodes`` references of a bank, the first
+    initial error of each (references spread evenly over the bank): the observations at every
+    step, fields (E, L + 1, ·), and the steps T it acted in each, (E,)."""
+    bank = make_bank(system, bank_name)
+    refs = bank.references.size
+    chosen = torch.linspace(0, refs - 1, min(episodes, refs)).round().long().unique()
+    index = chosen * (bank.episodes // refs)
+    bank = EvalBank(
+        bank.system, bank.split, bank.references, bank.ref_index[index], bank.x_err[index]
+    )
+    controller = OpenLoop(system.m) if policy is None else PolicyController(policy)
+    r = rollout(system, controller, bank)
+    E, K = r.x.shape[0], r.x.shape[1]
+    step = torch.arange(K).expand(E, K)
+    ref = bank.ref_index[:, None].expand(E, K)
+    x_ref, u_ref = bank.references.at(ref.reshape(-1), step.reshape(-1))
+    t = (step.float() / bank.references.max_steps)[..., None]
+    return Observation(r.x, x_ref.reshape(E, K, -1), u_ref.reshape(E, K, -1), t), r.steps
+
+
 def fit_to_controller(
     model: ControlAffineSystem,
     true: ControlAffineSystem,
@@ -83,8 +115,11 @@ def certify(
     lam: float = 0.5,
     samples: int = 2048,
     seed: int = 0,
+    episodes: int = 0,
 ) -> dict[str, Any]:
-    """The certificate report: condition statistics per state set and per model."""
+    """The certificate report: condition statistics per state set and per model, and with
+    ``episodes`` > 0 the contraction the loop realises over that many whole test-bank
+    episodes under the true model (:func:`~cac.certificates.statistics.realised_contraction`)."""
     if cmg.n != true.n or learned.n != true.n:
         raise ValueError(
             f"the metric is for n = {cmg.n}, the dynamics for n = {learned.n}, "
@@ -107,6 +142,11 @@ def certify(
             model_name: condition_stats(model, cmg, states, feedback, lam)
             for model_name, model in (("learned", learned), ("true", true))
         }
+    if episodes > 0:
+        trajectory, steps = episode_trajectories(true, policy, episodes)
+        report["episodes"] = realised_contraction(
+            true, cmg, trajectory, steps, feedback, true.spec.dt, lam
+        )
     return report
 
 
@@ -145,6 +185,15 @@ def format_report(report: dict[str, Any]) -> str:
                 f"{s['C_W1_negative_fraction']:>8.1%}"
                 f"{m['median']:>11.3g}/{m['p95']:<10.3g}{w1['median']:>11.3g}/{w1['p95']:<10.3g}"
                 f"{w2['median']:>9.3g}/{w2['p95']:<10.3g}{s['W_span']:>8.3g}"
+            )
+    realised = report.get("episodes")
+    if realised is not None:
+        for name in ("euclidean", "metric"):
+            r = realised[name]
+            lines.append(
+                f"{realised['episodes']} whole test-bank episodes, true model, {name}: realised "
+                f"rate median {r['rate_median']:.3g}/s (5th percentile {r['rate_p05']:.3g}), "
+                f"at λ or faster in {r['fraction_at_lam']:.1%}"
             )
     lines.append(
         "C_M≺0 at λ and at λ/10; any K: states where some gain would make C_M ≺ 0 with this "

@@ -4,10 +4,10 @@
 
 For each finished run of issue 12's table (``benchmarks/runs/contraction/``), the policy's
 whole episodes on 100 test-bank references (the first initial error of each) are rolled out on
-the true system, and the variational equation δẋ = (A + BK)δx is integrated along them
-(:func:`cac.certificates.statistics.realised_contraction`): per episode, the realised rate
-−ln σ_max(Φ_T) / (T·dt), Euclidean, so every method is measured without a metric, and for CAC
-also in its co-trained metric. Per run: the median over episodes and the fraction of episodes
+the true system, and the simulator's step is linearised along them (Euler, K zero where the
+control saturates; :func:`cac.certificates.statistics.realised_contraction`): per episode, the
+realised rate −ln σ_max(Φ_T) / (T·dt), Euclidean, so every method is measured without a
+metric, and for CAC also in its co-trained metric. Per run: the median over episodes and the fraction of episodes
 at the run's λ or faster; then the mean ± 95% CI over seeds, and CAC's paired difference.
 Cells are cached in the JSON (an interrupted run resumes); writes
 ``benchmarks/results/realised_contraction.{md,json}``.
@@ -29,7 +29,7 @@ from cac.io import write_json, write_text
 from cac.runtime import machine_info
 
 EPISODES = 100
-METHODS = ("cac", "ppo", "cac-fixed-metric")
+METHODS = ("cac", "ppo", "cac-fixed-metric", "cac-no-entropy", "cac-identity-penalty")
 
 
 def run_cell(root: Path, system: str, algo: str, seed: int) -> dict[str, Any]:
@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"Command: `{' '.join(['python', *sys.argv])}` (the protocol is in the script's "
         f"docstring). {EPISODES} episodes a run, one per test-bank reference, true system. "
-        "Rate: −ln σ_max(Φ_T) / (T·dt) of the variational equation along the episode, the "
+        "Rate: −ln σ_max(Φ_T) / (T·dt) of the linearised simulator step along the episode, the "
         "median over its episodes; mean ± 95% CI over seeds.",
         "",
         *summarise(cells, systems, algos, args.seeds),

@@ -213,39 +213,43 @@ def test_certify_fit_flags_need_a_fit(tmp_path, capsys):
     assert "is a directory" in capsys.readouterr().err
 
 
-def test_realised_contraction_of_a_constant_linear_loop_is_that_of_its_exponential():
-    """u = −K(x − x*) on ẋ = Ax + Bu: the Jacobian is J = A − BK at every state, so over T
-    steps Φ_T = exp(T·dt·J) and the realised rates are −ln σ_max(exp(T·dt·J)) / (T·dt),
-    Euclidean, and with a constant W = LLᵀ, −ln σ_max(L⁻¹ exp(T·dt·J) L) / (T·dt)."""
+def test_realised_contraction_of_a_constant_linear_loop_is_that_of_its_euler_step():
+    """u = −K(x − x*) on ẋ = Ax + Bu, unsaturated: the Jacobian is J = A − BK at every state,
+    so over T Euler steps Φ_T = (I + dt·J)ᵀ and the realised rates are −ln σ_max(Φ_T) / (T·dt),
+    Euclidean, and with a constant W = LLᵀ, −ln σ_max(L⁻¹Φ_T L) / (T·dt). Where the control
+    saturates, K drops out and the loop is A's."""
     from cac.certificates.statistics import realised_contraction
 
     system, dt = Linear(), 0.05
     steps = torch.tensor([40, 7, 25])
     E, K = 3, 41
-    x = (torch.rand(E, K, 2, generator=torch.Generator().manual_seed(0)) - 0.5) * 4
-    trajectory = Observation(x, torch.zeros_like(x), torch.zeros(E, K, 1), torch.zeros(E, K, 1))
+    x = (torch.rand(E, K, 2, generator=torch.Generator().manual_seed(0)) - 0.5) * 1.0
+    zeros = torch.zeros(E, K, 1)
     W0 = torch.tensor([[2.0, 0.3], [0.3, 1.0]])
 
     class Constant:
         def W(self, x_):
             return W0.expand(x_.shape[0], 2, 2)
 
-    report = realised_contraction(system, Constant(), trajectory, steps, _gain, dt, 0.5)
+    def rates(J, W):
+        L = torch.linalg.cholesky(W)
+        euclid, metric = [], []
+        for T in steps.tolist():
+            Phi = torch.linalg.matrix_power(torch.eye(2) + dt * J, T)
+            euclid.append(-torch.log(torch.linalg.matrix_norm(Phi, ord=2)) / (T * dt))
+            gain = torch.linalg.solve(L, Phi @ L)
+            metric.append(-torch.log(torch.linalg.matrix_norm(gain, ord=2)) / (T * dt))
+        return {"euclidean": torch.stack(euclid), "metric": torch.stack(metric)}
+
     J = (Linear.A - Linear.constant_B @ K0.double()).float()
-    L = torch.linalg.cholesky(W0)
-    euclid, metric = [], []
-    for T in steps.tolist():
-        Phi = torch.linalg.matrix_exp(T * dt * J)
-        euclid.append(-torch.log(torch.linalg.matrix_norm(Phi, ord=2)) / (T * dt))
-        gain = torch.linalg.solve(L, Phi @ L)
-        metric.append(-torch.log(torch.linalg.matrix_norm(gain, ord=2)) / (T * dt))
-    for name, rates in (("euclidean", euclid), ("metric", metric)):
-        rates = torch.stack(rates)
-        got = report[name]
-        torch.testing.assert_close(
-            torch.tensor(got["rate_median"]), rates.median(), atol=1e-4, rtol=1e-4
-        )
-        assert got["fraction_at_lam"] == float((rates >= 0.5).float().mean())
-    assert report["episodes"] == 3
+    for states, loop_J in ((x, J), (x + 40.0, Linear.A.float())):
+        trajectory = Observation(states, torch.zeros_like(states), zeros, zeros)
+        report = realised_contraction(system, Constant(), trajectory, steps, _gain, dt, 0.5)
+        assert report["episodes"] == 3
+        for name, expected in rates(loop_J, W0).items():
+            got = report[name]
+            median = torch.tensor(got["rate_median"])
+            torch.testing.assert_close(median, expected.median(), atol=1e-4, rtol=1e-4)
+            assert got["fraction_at_lam"] == float((expected >= 0.5).float().mean())
     with pytest.raises(ValueError, match="at least one step and its final state"):
         realised_contraction(system, None, trajectory, torch.tensor([41, 1, 1]), _gain, dt, 0.5)

@@ -14,6 +14,7 @@ from torch import Tensor
 from cac.certificates.ccm import ClosedLoop, FeedbackFn, ccm_residuals, closed_loop
 from cac.certificates.metric import MetricGenerator
 from cac.sim.references import uniform
+from cac.sim.step_rule import clip_control
 from cac.sim.tracking import Observation
 from cac.systems.base import ControlAffineSystem
 
@@ -106,11 +107,12 @@ def realised_contraction(
     lam: float,
 ) -> dict[str, Any]:
     """The contraction the closed loop realises over whole episodes, which a pointwise
-    C_M ≺ 0 only bounds: the variational equation δẋ = (A + BK)δx integrated along each
-    episode (the Jacobian held over a step, Φₖ₊₁ = exp(dt·Jₖ)Φₖ), then its worst-case gain
-    over the episode, Euclidean σ_max(Φ_T) and in the metric σ_max(L_T⁻¹Φ_T L₀) with W = LLᵀ
-    (‖δx‖_M = ‖L⁻¹δx‖). The realised rate is −ln(gain) / (T·dt); C_M ≺ 0 at every state of
-    an episode guarantees at least λ in the metric (the Euclidean rate needs no metric).
+    C_M ≺ 0 only bounds: the simulator's step linearised along each episode (Euler,
+    Φₖ₊₁ = (I + dt·Jₖ)Φₖ, Jₖ = A + BK at the applied control clip_U(u), with K's rows zero
+    where clip_U saturates; the clip to X is not), then the worst-case gain over the episode,
+    Euclidean σ_max(Φ_T) and in the metric σ_max(L_T⁻¹Φ_T L₀) with W = LLᵀ (‖δx‖_M =
+    ‖L⁻¹δx‖). The realised rate is −ln(gain) / (T·dt); C_M ≺ 0 along an episode promises about
+    λ in the metric (exactly λ for the continuous loop), and the Euclidean rate needs no metric.
 
     trajectory: fields (E, K, ·), the observations at the K ≥ max(steps) + 1 steps of E
     episodes; steps: (E,) the controller's steps T in each (T ≥ 1). Returns the rates' median
@@ -124,7 +126,10 @@ def realised_contraction(
     Phi = torch.eye(n).expand(E, n, n).clone()
     for k in range(int(steps.max())):
         loop = closed_loop(model, x[:, k], x_ref[:, k], u_ref[:, k], policy, t[:, k]).detached()
-        step = torch.linalg.matrix_exp(dt * (loop.A + loop.B @ loop.K))
+        applied = clip_control(model, loop.u)
+        free = (applied == loop.u).to(loop.K.dtype)
+        loop = loop._replace(u=applied, K=loop.K * free[..., None])
+        step = torch.eye(n) + dt * (loop.A + loop.B @ loop.K)
         Phi = torch.where((k < steps)[:, None, None], step @ Phi, Phi)
     duration = steps.float() * dt
 

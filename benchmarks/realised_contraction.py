@@ -7,8 +7,9 @@ whole episodes on 100 test-bank references (the first initial error of each) are
 the true system, and the simulator's step is linearised along them (Euler, K zero where the
 control saturates; :func:`cac.certificates.statistics.realised_contraction`): per episode, the
 realised rate −ln σ_max(Φ_T) / (T·dt), Euclidean, so every method is measured without a
-metric, and for CAC also in its co-trained metric. Per run: the median over episodes and the fraction of episodes
-at the run's λ or faster; then the mean ± 95% CI over seeds, and CAC's paired difference.
+metric, and for CAC also in its co-trained metric. Per run: the median over episodes and the
+fraction of episodes at the run's λ or faster; then the mean ± 95% CI over seeds, and CAC's
+paired difference. A run that does not exist is skipped.
 Cells are cached in the JSON (an interrupted run resumes); writes
 ``benchmarks/results/realised_contraction.{md,json}``.
 """
@@ -125,7 +126,8 @@ def main(argv: list[str] | None = None) -> int:
             for algo in algos:
                 for seed in range(args.seeds):
                     key = f"{system}/{algo}/{seed}"
-                    if key in cells:
+                    exists = (Path(args.runs) / "runs" / system / algo / f"seed{seed}").is_dir()
+                    if key in cells or not exists:
                         continue
                     cells[key] = run_cell(Path(args.runs), system, algo, seed)
                     print(key, json.dumps(cells[key]), flush=True)

@@ -28,8 +28,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from cac.io import write_json, write_text
-from cac.runtime import machine_info
+from cac.io import write_text
+from cac.runtime import cached_cells
 
 FIT_STATES = 8192
 TEST_STATES = 1024
@@ -137,20 +137,20 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     systems, algos = args.systems.split(","), args.algos.split(",")
     out = Path(args.out)
-    cache = out.with_suffix(".json")
-    data = json.loads(cache.read_text()) if cache.is_file() else {"cells": {}}
+    keys = [f"{sy}/{al}/{se}" for sy in systems for al in algos for se in range(args.seeds)]
+
+    def compute(key: str) -> dict[str, Any]:
+        system, algo, seed = key.split("/")
+        return fit_cell(Path(args.runs), system, algo, int(seed), args.steps)
+
+    data = cached_cells(
+        out.with_suffix(".json"),
+        [] if args.report_only else keys,
+        compute,
+        " ".join(["python", *sys.argv]),
+        stale=lambda cell: cell["steps"] != args.steps,
+    )
     cells: dict[str, Any] = data["cells"]
-    if not args.report_only:
-        for system in systems:
-            for algo in algos:
-                for seed in range(args.seeds):
-                    key = f"{system}/{algo}/{seed}"
-                    if key in cells and cells[key]["steps"] == args.steps:
-                        continue
-                    cells[key] = fit_cell(Path(args.runs), system, algo, seed, args.steps)
-                    print(key, json.dumps(cells[key]), flush=True)
-                    data["machine"] = machine_info(" ".join(["python", *sys.argv]))
-                    write_json(cache, data)
     lines = [
         "# Issue 12: is the closed loop certifiable? A metric fitted to each finished policy",
         "",

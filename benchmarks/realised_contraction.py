@@ -26,8 +26,8 @@ import numpy as np
 import torch
 
 from cac.eval.metrics import mean_ci95
-from cac.io import write_json, write_text
-from cac.runtime import machine_info
+from cac.io import write_text
+from cac.runtime import cached_cells
 
 EPISODES = 100
 METHODS = ("cac", "ppo", "cac-fixed-metric", "cac-no-entropy", "cac-identity-penalty")
@@ -118,21 +118,25 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     systems, algos = args.systems.split(","), args.algos.split(",")
     out = Path(args.out)
-    cache = out.with_suffix(".json")
-    data = json.loads(cache.read_text()) if cache.is_file() else {"cells": {}}
+    keys = [
+        f"{system}/{algo}/{seed}"
+        for system in systems
+        for algo in algos
+        for seed in range(args.seeds)
+        if (Path(args.runs) / "runs" / system / algo / f"seed{seed}").is_dir()
+    ]
+
+    def compute(key: str) -> dict[str, Any]:
+        system, algo, seed = key.split("/")
+        return run_cell(Path(args.runs), system, algo, int(seed))
+
+    data = cached_cells(
+        out.with_suffix(".json"),
+        [] if args.report_only else keys,
+        compute,
+        " ".join(["python", *sys.argv]),
+    )
     cells: dict[str, Any] = data["cells"]
-    if not args.report_only:
-        for system in systems:
-            for algo in algos:
-                for seed in range(args.seeds):
-                    key = f"{system}/{algo}/{seed}"
-                    exists = (Path(args.runs) / "runs" / system / algo / f"seed{seed}").is_dir()
-                    if key in cells or not exists:
-                        continue
-                    cells[key] = run_cell(Path(args.runs), system, algo, seed)
-                    print(key, json.dumps(cells[key]), flush=True)
-                    data["machine"] = machine_info(" ".join(["python", *sys.argv]))
-                    write_json(cache, data)
     lines = [
         "# Issue 12: the contraction each policy realises along whole test-bank episodes",
         "",

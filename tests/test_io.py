@@ -1,4 +1,5 @@
 import argparse
+import json
 import os
 import stat
 import tempfile
@@ -120,3 +121,23 @@ def test_labelled_path_splits_at_the_last_equals_sign(tmp_path):
             labelled_path(bad)
     with pytest.raises(argparse.ArgumentTypeError, match="is not a folder"):
         labelled_path(f"CAC={tmp_path / 'lam=0.3'}")
+
+
+def test_cached_cells_compute_what_is_missing_or_stale_and_resume(tmp_path, capsys):
+    from cac.runtime import cached_cells
+
+    cache, calls = tmp_path / "cells.json", []
+
+    def compute(key):
+        calls.append(key)
+        return {"value": len(calls)}
+
+    data = cached_cells(cache, ["a", "b"], compute, "cmd")
+    assert data["cells"] == {"a": {"value": 1}, "b": {"value": 2}}
+    assert data["machine"]["command"] == "cmd"
+    assert json.loads(cache.read_text())["cells"] == data["cells"]
+    # A second run computes only the new key, and recomputes what is stale.
+    data = cached_cells(cache, ["a", "b", "c"], compute, "cmd", stale=lambda c: c["value"] == 2)
+    assert calls == ["a", "b", "b", "c"]
+    assert data["cells"] == {"a": {"value": 1}, "b": {"value": 3}, "c": {"value": 4}}
+    assert "c {" in capsys.readouterr().out

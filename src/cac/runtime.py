@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -83,3 +84,29 @@ def write_report(
     write_text(out / f"{stem}.md", text)
     write_json(out / f"{stem}.json", {"machine": machine, "results": rows})
     return text
+
+
+def cached_cells(
+    cache: Path,
+    keys: Iterable[str],
+    compute: Callable[[str], dict[str, Any]],
+    command: str,
+    stale: Callable[[dict[str, Any]], bool] = lambda cell: False,
+) -> dict[str, Any]:
+    """A benchmark's results per cell, kept in the JSON file ``cache``: each key not there yet
+    (or whose cell is ``stale``) is computed, printed and saved at once, with the machine and
+    ``command``, so an interrupted benchmark resumes where it stopped. Returns every cell."""
+    import json
+
+    from cac.io import write_json
+
+    data = json.loads(cache.read_text()) if cache.is_file() else {"cells": {}}
+    cells: dict[str, Any] = data["cells"]
+    for key in keys:
+        if key in cells and not stale(cells[key]):
+            continue
+        cells[key] = compute(key)
+        print(key, json.dumps(cells[key]), flush=True)
+        data["machine"] = machine_info(command)
+        write_json(cache, data)
+    return data

@@ -215,9 +215,7 @@ def cmd_certify(args: argparse.Namespace) -> int:
     # A policy names its system as the run does (module:Class for a user's own robot).
     policy_system = None if policy is None else system_name(policy.config.system)
     cmg = None if args.metric is None else load_metric(args.metric)
-    if args.dynamics is not None:
-        learned = load_dynamics(args.dynamics)
-    else:
+    if args.dynamics is None:
         # A fit without --dynamics is a fit under the true system, which the report says.
         if args.metric is not None and not fitting:
             _check_true_model_run(Path(args.metric))
@@ -225,6 +223,8 @@ def cmd_certify(args: argparse.Namespace) -> int:
         if name is None:
             raise ValueError("name the system: give --dynamics, --metric or --policy")
         learned = make_system(name)
+    else:
+        learned = load_dynamics(args.dynamics)
     given = [("dynamics", learned.name)] if args.dynamics is not None else []
     if cmg is not None:
         given.append(("metric", cmg.config.system))

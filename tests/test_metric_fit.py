@@ -217,7 +217,8 @@ def test_realised_contraction_of_a_constant_linear_loop_is_that_of_its_euler_ste
     """u = −K(x − x*) on ẋ = Ax + Bu, unsaturated: the Jacobian is J = A − BK at every state,
     so over T Euler steps Φ_T = (I + dt·J)ᵀ and the realised rates are −ln σ_max(Φ_T) / (T·dt),
     Euclidean, and with a constant W = LLᵀ, −ln σ_max(L⁻¹Φ_T L) / (T·dt). Where the control
-    saturates, K drops out and the loop is A's."""
+    saturates, K drops out and the loop is A's; where the clip to X holds a coordinate, its row
+    is zero."""
     from cac.certificates.statistics import realised_contraction
 
     system, dt = Linear(), 0.05
@@ -253,3 +254,11 @@ def test_realised_contraction_of_a_constant_linear_loop_is_that_of_its_euler_ste
             assert got["fraction_at_lam"] == float((expected >= 0.5).float().mean())
     with pytest.raises(ValueError, match="at least one step and its final state"):
         realised_contraction(system, None, trajectory, torch.tensor([41, 1, 1]), _gain, dt, 0.5)
+    # A step the clip to X stops (p = 49.99, v = 5 leaves p ≤ 50) forgets p's perturbation:
+    # Φ = diag(0, 1)(I + dt·A), the control saturated.
+    edge = torch.tensor([[[49.99, 5.0], [50.0, 5.0]]])
+    one = Observation(edge, torch.zeros_like(edge), torch.zeros(1, 2, 1), torch.zeros(1, 2, 1))
+    report = realised_contraction(system, None, one, torch.tensor([1]), _gain, dt, 0.5)
+    Phi = torch.diag(torch.tensor([0.0, 1.0])) @ (torch.eye(2) + dt * Linear.A.float())
+    expected = -torch.log(torch.linalg.matrix_norm(Phi, ord=2)) / dt
+    torch.testing.assert_close(torch.tensor(report["euclidean"]["rate_median"]), expected)

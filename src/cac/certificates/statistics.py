@@ -108,8 +108,9 @@ def realised_contraction(
 ) -> dict[str, Any]:
     """The contraction the closed loop realises over whole episodes, which a pointwise
     C_M ≺ 0 only bounds: the simulator's step linearised along each episode (Euler,
-    Φₖ₊₁ = (I + dt·Jₖ)Φₖ, Jₖ = A + BK at the applied control clip_U(u), with K's rows zero
-    where clip_U saturates; the clip to X is not), then the worst-case gain over the episode,
+    Φₖ₊₁ = Dₖ(I + dt·Jₖ)Φₖ, Jₖ = A + BK at the applied control clip_U(u), with K's rows zero
+    where clip_U saturates, and Dₖ zero on the coordinates the clip to X holds at a bound,
+    one elsewhere), then the worst-case gain over the episode,
     Euclidean σ_max(Φ_T) and in the metric σ_max(L_T⁻¹Φ_T L₀) with W = LLᵀ (‖δx‖_M =
     ‖L⁻¹δx‖). The realised rate is −ln(gain) / (T·dt); C_M ≺ 0 along an episode promises about
     λ in the metric (exactly λ for the continuous loop), and the Euclidean rate needs no metric.
@@ -129,7 +130,11 @@ def realised_contraction(
         applied = clip_control(model, loop.u)
         free = (applied == loop.u).to(loop.K.dtype)
         loop = loop._replace(u=applied, K=loop.K * free[..., None])
-        step = torch.eye(n) + dt * (loop.A + loop.B @ loop.K)
+        # The step clips to X: a coordinate it holds at a bound forgets its perturbation.
+        bounds = model.bounds(x[:, k])
+        ahead = model.wrap(x[:, k] + dt * loop.xdot)
+        inside = ((ahead >= bounds.x_min) & (ahead <= bounds.x_max)).to(loop.K.dtype)
+        step = inside[..., None] * (torch.eye(n) + dt * (loop.A + loop.B @ loop.K))
         Phi = torch.where((k < steps)[:, None, None], step @ Phi, Phi)
     duration = steps.float() * dt
 

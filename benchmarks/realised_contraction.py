@@ -5,11 +5,12 @@
 For each finished run of issue 12's table (``benchmarks/runs/contraction/``), the policy's
 whole episodes on 100 test-bank references (the first initial error of each) are rolled out on
 the true system, and the simulator's step is linearised along them (Euler, K zero where the
-control saturates, rows zero where the clip to X holds a coordinate; :func:`cac.certificates.statistics.realised_contraction`): per episode, the
-realised rate −ln σ_max(Φ_T) / (T·dt), Euclidean, so every method is measured without a
-metric, and for CAC also in its co-trained metric. Per run: the median over episodes and the
-fraction of episodes at the run's λ or faster; then the mean ± 95% CI over seeds, and CAC's
-paired difference. A run that does not exist is skipped.
+control saturates, rows zero where the clip to X holds a coordinate;
+:func:`cac.certificates.statistics.realised_contraction`): per episode, the realised rate
+−ln σ_max(Φ_T) / (T·dt), Euclidean, so every method is measured without a metric, and for CAC
+also in its co-trained metric. Per run: the median over episodes and the fraction of episodes
+at the run's λ or faster; then the mean ± 95% CI over seeds, and CAC's paired difference. A
+run that does not exist is skipped.
 Cells are cached in the JSON (an interrupted run resumes); writes
 ``benchmarks/results/realised_contraction.{md,json}``.
 """

@@ -556,6 +556,49 @@ def test_actor_certificate_penalty_is_the_certificate_of_the_current_policy():
     assert reached == {(0, True), (1, False)}
 
 
+def test_actor_certificate_penalty_on_the_applied_loop_has_no_gain_where_saturated():
+    """With ``plant``, u* far above U saturates every input: the penalty is the certificate of
+    the constant control u_max without gain (closed_loop's open loop there), and no gradient
+    reaches the actor."""
+    from cac.algos.cac import actor_certificate_penalty
+    from cac.models.policy import Critic, GaussianPolicy, PolicyConfig
+    from cac.rl.ppo import PPO, PPOConfig
+    from cac.sim.tracking import Observation
+
+    car = make_system("car")
+    generator = torch.Generator().manual_seed(4)
+    torch.manual_seed(4)
+    x = random_states(car, 6, generator).float()
+    x_ref, _ = (a.float() for a in _reference(car, x.double(), generator))
+    u_ref = (10 * car.u_max).float().expand(6, -1)
+    t = torch.rand(6, 1, generator=generator)
+    policy = GaussianPolicy(PolicyConfig("car"), car)
+    stack = PPO(policy, Critic(car), PPOConfig()).stack
+    cmg = MetricGenerator.for_system(car)
+    with torch.no_grad():
+        terms = feedback_terms(cmg.W, closed_loop(car, x, x_ref, u_ref), x, LAM)
+    obs = Observation(*(a.unsqueeze(0) for a in (x, x_ref, u_ref, t)))
+    penalty = actor_certificate_penalty(
+        obs,
+        stack.features(obs),
+        feedback_jacobian(policy.encoder, x, x_ref, u_ref, t).detach().unsqueeze(0),
+        terms._make(a.unsqueeze(0) for a in terms),
+        torch.tensor([2.0]),
+        weight=3.0,
+        margin=0.05,
+        plant=car,
+    )(stack)
+
+    u_max = car.u_max.float().expand(6, -1)
+    with torch.no_grad():
+        C_M = ccm_residuals(cmg.W, closed_loop(car, x, x_ref, u_max), x, LAM).C_M
+    expected = 3.0 * torch.relu(torch.linalg.eigvalsh(C_M)[:, -1] / 2.0 + 0.05).mean()
+    assert expected > 0
+    torch.testing.assert_close(penalty[0], expected, rtol=1e-4, atol=1e-5)
+    grads = torch.autograd.grad(penalty.sum(), stack.leaves, allow_unused=True)
+    assert all(g is None or bool(g.abs().max() == 0) for g in grads)
+
+
 def test_relative_C_M_is_C_M_in_the_metric():
     """In the metric the term is relu(max eig(W·C_M)): the rates along the generalised
     eigenvectors, which a constant metric's scale does not change; Eq. 9's term shrinks as 1/c

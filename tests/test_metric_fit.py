@@ -192,19 +192,22 @@ def test_certify_fits_a_runs_metric_under_its_model_and_leaves_the_file(tmp_path
     argv += ["--fit-steps", "2", "--fit-states", "32", "--samples", "16", "--episodes", "0"]
     assert main(argv) == 0
     text = capsys.readouterr().out
-    assert f"metric fitted to the controller ({metric}, 2 steps under {dyn}" in text
-    assert "W span" in text
+    assert f"metric fitted to the controller's smooth loop ({metric}, 2 steps under {dyn}" in text
+    assert "W span" in text and "applied" in text
     assert metric.read_bytes() == before
     assert main([*argv, "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["metric"] == "fitted (not saved)" and report["fit"]["start"] == str(metric)
+    assert report["fit"]["loop"] == "smooth"
+    assert main([*argv, "--json", "--fit-loop", "applied"]) == 0
+    assert json.loads(capsys.readouterr().out)["fit"]["loop"] == "applied"
     # Another --seed draws other states: the fit and its report differ.
     assert main([*argv, "--json", "--seed", "1"]) == 0
     assert json.loads(capsys.readouterr().out)["fit"] != report["fit"]
 
 
 def test_certify_fit_flags_need_a_fit(tmp_path, capsys):
-    for extra in (["--fit-states", "10"], ["--fit-lr", "0.01"]):
+    for extra in (["--fit-states", "10"], ["--fit-lr", "0.01"], ["--fit-loop", "applied"]):
         assert main(["certify", "--metric", "m.pt", *extra]) == 2
         assert "sets the fit: give --fit-steps too" in capsys.readouterr().err
     (tmp_path / "d").mkdir()
@@ -262,3 +265,47 @@ def test_realised_contraction_of_a_constant_linear_loop_is_that_of_its_euler_ste
     Phi = torch.diag(torch.tensor([0.0, 1.0])) @ (torch.eye(2) + dt * Linear.A.float())
     expected = -torch.log(torch.linalg.matrix_norm(Phi, ord=2)) / dt
     torch.testing.assert_close(torch.tensor(report["euclidean"]["rate_median"]), expected)
+
+
+def test_the_applied_loop_has_no_gain_on_a_saturated_input():
+    """clip_U(u) and diag(1[u inside U])·K, for any leading dimensions; a saturated input
+    passes no gradient to u or K."""
+    from cac.certificates.ccm import applied_control
+
+    system = Linear()  # U = [−2, 2]
+    u = torch.tensor([[[1.5], [2.5]], [[-3.0], [-2.0]]], requires_grad=True)  # (S, P, m)
+    K = torch.ones(2, 2, 1, 2, requires_grad=True)
+    clipped, gain = applied_control(system, u, K)
+    torch.testing.assert_close(clipped, torch.tensor([[[1.5], [2.0]], [[-2.0], [-2.0]]]))
+    inside = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    torch.testing.assert_close(gain, inside[..., None, None].expand(2, 2, 1, 2))
+    du, dK = torch.autograd.grad((clipped.sum() + gain.sum()), (u, K))
+    torch.testing.assert_close(du, inside[..., None])
+    torch.testing.assert_close(dK, inside[..., None, None].expand(2, 2, 1, 2))
+
+
+def test_the_applied_certificate_is_the_open_loops_where_the_control_saturates():
+    """With a constant M solving (J + λI)ᵀM + M(J + λI) = −I for J = A − BK (Hurwitz at rate
+    0.6 > λ = 0.5), C_M ≺ 0 on the smooth loop everywhere. Where u = −Kx saturates, the plant
+    runs A, whose rate 0.25 < λ no constant metric certifies: the applied certificate fails
+    there and only there."""
+    from cac.certificates.statistics import condition_stats
+
+    system = Linear()
+    eye = torch.eye(2, dtype=torch.float64)
+    J_T = (Linear.A - Linear.constant_B @ K0.double() + LAM * eye).T.contiguous()
+    lyapunov = torch.kron(eye, J_T) + torch.kron(J_T, eye)  # vec(JᵀM + MJ), column-major
+    M = torch.linalg.solve(lyapunov, -eye.T.reshape(-1)).reshape(2, 2).T
+    W0 = torch.linalg.inv(M).float()
+
+    class Constant:
+        def W(self, x_):
+            return W0.expand(x_.shape[0], 2, 2)
+
+    for scale, saturated in ((0.3, 0.0), (30.0, 1.0)):  # |Kx| ≤ 0.66 < 2, or ≥ 2 almost surely
+        states = _states(256, 3)
+        states = states._replace(x=states.x * scale)
+        stats = condition_stats(system, Constant(), states, _gain, LAM)
+        assert stats["C_M_negative_fraction"] == 1.0
+        assert stats["saturated_fraction"] == pytest.approx(saturated, abs=0.02)
+        assert stats["C_M_applied_negative_fraction"] == pytest.approx(1 - saturated, abs=0.02)

@@ -1,5 +1,6 @@
 import dataclasses
 import json
+import math
 import shutil
 
 import pandas as pd
@@ -453,6 +454,25 @@ def test_actor_certificate_penalty_is_logged_and_changes_training(tmp_path):
         assert summary["mauc_mean"] != plain["mauc_mean"]
         runs[metric] = logged
     assert not runs["cmg"].equals(runs["identity"])
+
+
+def test_the_applied_loop_option_trains_and_is_validated(tmp_path):
+    """``cac.certificate_loop = "applied"`` runs the CMG, the actor's penalty and the checkpoint
+    certificate on the loop the plant runs; another value is refused by name."""
+    summary = _train(
+        tmp_path,
+        "applied",
+        **{
+            "cac.certificate_loop": "applied",
+            "cac.actor_certificate": 1.0,
+            "cac.checkpoint_certificate": 0.5,
+        },
+    ).train()
+    logged = pd.read_csv(tmp_path / "applied" / "metrics.csv")
+    assert logged["regulariser"].notna().all() and math.isfinite(summary["mauc_mean"])
+    assert logged["validation_C_M_fraction"].dropna().between(0, 1).all()
+    with pytest.raises(ValueError, match=r"cac\.certificate_loop must be one of smooth, applied"):
+        preset_config("cac", "car", "smoke", **{"cac.certificate_loop": "clipped"})
 
 
 def test_wall_time_counts_validations_and_checkpoints(tmp_path, monkeypatch):

@@ -11,6 +11,7 @@ from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
+from cac.certificates.ccm import LOOPS
 from cac.eval.banks import SPLITS
 
 EXIT_USAGE = 2
@@ -200,7 +201,11 @@ def cmd_certify(args: argparse.Namespace) -> int:
     fitting = args.fit_steps is not None
     if args.metric is None and not fitting:
         raise ValueError("give --metric, or --fit-steps to fit a fresh metric to the controller")
-    for flag, given in (("--fit-states", args.fit_states), ("--fit-lr", args.fit_lr)):
+    for flag, given in (
+        ("--fit-states", args.fit_states),
+        ("--fit-lr", args.fit_lr),
+        ("--fit-loop", args.fit_loop),
+    ):
         if given is not None and not fitting:
             raise ValueError(f"{flag} sets the fit: give --fit-steps too")
     if args.save_metric is not None:
@@ -241,7 +246,9 @@ def cmd_certify(args: argparse.Namespace) -> int:
     fit = None
     if fitting:
         config = MetricFitConfig(
-            steps=args.fit_steps, **({} if args.fit_lr is None else {"lr": args.fit_lr})
+            steps=args.fit_steps,
+            loop=args.fit_loop or "smooth",
+            **({} if args.fit_lr is None else {"lr": args.fit_lr}),
         )
         states = FIT_STATES if args.fit_states is None else args.fit_states
         start = args.metric or "fresh"
@@ -255,6 +262,7 @@ def cmd_certify(args: argparse.Namespace) -> int:
             "start": start,
             "seed": args.seed,
             "lr": config.lr,
+            "loop": config.loop,
         }
         if args.save_metric is not None:
             save_metric(args.save_metric, cmg, lam, {"fitted_to": args.policy, "fit": fit_record})
@@ -845,6 +853,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--fit-lr", type=_positive_float, help="the fit's Adam learning rate (default: 1e-3)"
+    )
+    p.add_argument(
+        "--fit-loop",
+        choices=LOOPS,
+        help="the closed loop the metric is fitted to: smooth (the policy's unclipped u and "
+        "gain, Eq. 3) or applied (u clipped to U, no gain on a saturated input; default: smooth)",
     )
     p.add_argument("--save-metric", help="write the fitted metric to this file")
     p.add_argument("--force", action="store_true", help="let --save-metric replace a file")

@@ -19,6 +19,7 @@ from cac.algos.ppo import PPOAlgorithm
 from cac.certificates.ccm import (
     ClosedLoop,
     FeedbackTerms,
+    applied_control,
     closed_loop,
     feedback_C_M,
     feedback_jacobian,
@@ -60,6 +61,7 @@ def actor_certificate_penalty(
     scale: Tensor,
     weight: float,
     margin: float,
+    plant: ControlAffineSystem | None = None,
 ) -> Regulariser:
     """The actor's certificate penalty (``cac.actor_certificate``) at fixed states of S seeds.
 
@@ -68,12 +70,17 @@ def actor_certificate_penalty(
     C_M's parts (S, P, ...) under each seed's frozen metric and model; scale: (S,) m̄ =
     mean tr M / n. The penalty of a stack of S policies is, per seed, weight · mean over P of
     relu(λ_max(C_M(u, K)) / m̄ + margin), with u = u* + μ(x) and K = ∂μ/∂x of the current
-    parameters, so its gradient reaches the actor through both.
+    parameters, so its gradient reaches the actor through both. With ``plant``, u and K are
+    those the plant applies (:func:`~cac.certificates.ccm.applied_control` under its U), and a
+    saturated input passes no gradient.
     """
 
     def penalty(stack: LearnerStack) -> Tensor:
         mu, gain = stack.mean_and_gain(features, d_features)
-        C_M = feedback_C_M(terms, obs.u_ref + mu, gain)
+        u = obs.u_ref + mu
+        if plant is not None:
+            u, gain = applied_control(plant, u, gain)
+        C_M = feedback_C_M(terms, u, gain)
         top = torch.linalg.eigvalsh(C_M)[..., -1] / scale.unsqueeze(1)
         return weight * torch.relu(top + margin).mean(1)
 
@@ -137,6 +144,12 @@ class CACAlgorithm(PPOAlgorithm):
         # The rewards under the just updated, now frozen, metric.
         return self.label(rollout), parts
 
+    def _loop(self, loop: ClosedLoop) -> ClosedLoop:
+        """``loop`` cut from the graph, as the CMG's certificate takes it
+        (``cac.certificate_loop``)."""
+        loop = loop.detached()
+        return loop.applied(self.system) if self.config.cac.certificate_loop == "applied" else loop
+
     def _cmg_phase(
         self, rollout: Rollout, steps: int, target: float | None = None
     ) -> dict[str, float]:
@@ -149,7 +162,7 @@ class CACAlgorithm(PPOAlgorithm):
         frozen = None
         if c.cmg_sampling == "shuffle":
             # The policy and the model are frozen for the phase: one closed loop serves all steps.
-            frozen = closed_loop(learned, *obs[:3], self.policy.mean, obs.t).detached()
+            frozen = self._loop(closed_loop(learned, *obs[:3], self.policy.mean, obs.t))
         batches = reshuffled_batches(size, batch, generator)
         parts: dict[str, float] = {}
         for _ in range(steps):
@@ -159,7 +172,7 @@ class CACAlgorithm(PPOAlgorithm):
                 idx = next(batches)
             x, x_ref, u_ref, t = (f[idx] for f in obs)
             if frozen is None:
-                loop = closed_loop(learned, x, x_ref, u_ref, self.policy.mean, t).detached()
+                loop = self._loop(closed_loop(learned, x, x_ref, u_ref, self.policy.mean, t))
             else:
                 loop = ClosedLoop(*(term[idx] for term in frozen))
             error = self.system.state_error(x, x_ref)
@@ -209,8 +222,9 @@ class CACAlgorithm(PPOAlgorithm):
         scale = torch.stack([p[3] for p in parts])
         # The encoder has no parameters: its features at these states serve every step.
         features = learners[0].policy.encoder(*obs)
+        plant = learners[0].system if c.certificate_loop == "applied" else None
         return actor_certificate_penalty(
-            obs, features, d_features, terms, scale, c.actor_certificate, c.ccm.margin
+            obs, features, d_features, terms, scale, c.actor_certificate, c.ccm.margin, plant
         )
 
     def certificate_states(
@@ -240,7 +254,8 @@ class CACAlgorithm(PPOAlgorithm):
         generator = torch.Generator().manual_seed(self.config.seed)
         states = visited_states(bank, evaluation.rollout, CERTIFIED_STATES, generator)
         stats = condition_stats(self.model(), self.cmg, states, self.policy.mean, c.ccm.lam)
-        return {"validation_C_M_fraction": stats["C_M_negative_fraction"]}
+        key = "C_M_applied" if c.certificate_loop == "applied" else "C_M"
+        return {"validation_C_M_fraction": stats[f"{key}_negative_fraction"]}
 
     def certified(self, figures: dict[str, float]) -> bool:
         required = self.config.cac.checkpoint_certificate

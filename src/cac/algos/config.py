@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from cac.algos.fit_dynamics import DynamicsConfig
+from cac.certificates.ccm import LOOPS
 from cac.certificates.losses import CCMLossConfig
 from cac.control.lqr import LQRConfig
 from cac.models.mlp import check_widths
@@ -110,6 +111,13 @@ class CACConfig:
     """The metric of the actor's certificate penalty: ``cmg`` (the learned M) or ``identity``
     (M = I, Ṁ = 0: contraction of the closed loop in the Euclidean metric; the ablation that
     removes the learned metric from the penalty)."""
+    certificate_loop: str = "smooth"
+    """The closed loop whose C_M the CMG loss, the actor's certificate penalty and the
+    certificate-aware checkpoint choice take: ``smooth`` (Eq. 3 with the policy's unclipped u
+    and K = ∂u/∂x) or ``applied`` (the loop the plant runs: u clipped to U, and no gain on a
+    saturated input; :meth:`cac.certificates.ccm.ClosedLoop.applied`). On the NeuralLander an
+    input saturates on most visited states, so the smooth certificate there is of gains the
+    plant does not apply (``benchmarks/results/applied_certificate.md``)."""
 
     def __post_init__(self) -> None:
         if not 0 <= self.checkpoint_certificate <= 1:
@@ -129,6 +137,7 @@ class CACConfig:
             ("reward_form", REWARD_FORMS),
             ("metric_sample", ("mean", "phase")),
             ("actor_certificate_metric", ("cmg", "identity")),
+            ("certificate_loop", LOOPS),
         ):
             if getattr(self, name) not in choices:
                 raise ValueError(

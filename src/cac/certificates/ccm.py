@@ -17,6 +17,7 @@ from torch import Tensor
 from torch.func import jacrev, jvp, vmap
 
 from cac.certificates.metric import MetricFn, metric_inverse
+from cac.sim.step_rule import clip_control
 from cac.systems.base import ControlAffineSystem
 from cac.systems.derivatives import batched_jacobian
 
@@ -55,6 +56,30 @@ class ClosedLoop(NamedTuple):
     def detached(self) -> ClosedLoop:
         """The same terms cut from the autograd graph (for a frozen model and policy)."""
         return ClosedLoop(*(t.detach() for t in self))
+
+    def applied(self, system: ControlAffineSystem) -> ClosedLoop:
+        """The loop as the plant runs it: u clipped to ``system``'s U, and K's rows zero for
+        the inputs the clip saturates (:func:`applied_control`)."""
+        u, K = applied_control(system, self.u, self.K)
+        return self._replace(u=u, K=K)
+
+
+LOOPS = ("smooth", "applied")
+"""The closed loops a certificate can be taken on: ``smooth`` (the policy's u and K = ∂u/∂x,
+Eq. 3 as written) or ``applied`` (the control the plant applies, clip_U(u), whose gain is zero
+for a saturated input; :meth:`ClosedLoop.applied`)."""
+
+
+def applied_control(system: ControlAffineSystem, u: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
+    """clip_U(u) and its gain ∂clip_U(u)/∂x = diag(1[u inside U])·K. u: (..., m), K: (..., m, n).
+
+    The simulator clips every command to U (``cac.sim.step_rule.clip_control``), so where an
+    input saturates the plant applies a constant and a perturbation of x does not reach it;
+    the gain K of the policy's unclipped output is then a gain the plant never applies. The
+    clip's derivative passes no gradient to a saturated input (u or K)."""
+    clipped = clip_control(system, u.reshape(-1, u.shape[-1])).reshape(u.shape)
+    inside = (clipped == u).to(K.dtype)
+    return clipped, K * inside[..., None]
 
 
 def feedback_jacobian(

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from cac.certificates.ccm import ClosedLoop, FeedbackFn, ccm_residuals, closed_loop
+from cac.certificates.ccm import LOOPS, ClosedLoop, FeedbackFn, ccm_residuals, closed_loop
 from cac.certificates.losses import CMG_GRAD_CLIP, in_the_metric, l_pd
 from cac.certificates.metric import MetricFn, MetricGenerator
 from cac.sim.tracking import Observation
@@ -42,8 +42,12 @@ class MetricFitConfig:
     """ε (1/s): r ≤ −ε is asked for, not merely r < 0."""
     w_ub: float = 10.0
     """Soft upper bound W ≼ w_ub·I."""
+    loop: str = "smooth"
+    """The closed loop fitted: ``smooth`` or ``applied`` (:data:`~cac.certificates.ccm.LOOPS`)."""
 
     def __post_init__(self) -> None:
+        if self.loop not in LOOPS:
+            raise ValueError(f"loop must be one of {', '.join(LOOPS)}, got {self.loop!r}")
         for name in ("steps", "batch"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
@@ -107,7 +111,8 @@ def fit_feedback_metric(
     generator: torch.Generator,
 ) -> MetricFit:
     """Train ``cmg``'s mean metric in place so that C_M ≺ 0 at rate λ along the closed loop of
-    ``model`` and the frozen ``feedback`` (None: δu = 0) at ``states`` (fields (P, ·)).
+    ``model`` and the frozen ``feedback`` (None: δu = 0) at ``states`` (fields (P, ·)), the
+    smooth loop or the one the plant applies (``config.loop``).
 
     The model's terms and the feedback's u and K are computed once; the minibatches come from
     :func:`reshuffled_batches` of ``generator``.
@@ -115,6 +120,8 @@ def fit_feedback_metric(
     x, x_ref, u_ref, t = (field.float() for field in states)
     size = x.shape[0]
     loop = closed_loop(model, x, x_ref, u_ref, feedback, t).detached()
+    if config.loop == "applied":
+        loop = loop.applied(model)
 
     def evaluate() -> tuple[float, float]:
         with torch.no_grad():

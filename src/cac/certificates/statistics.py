@@ -14,7 +14,6 @@ from torch import Tensor
 from cac.certificates.ccm import ClosedLoop, FeedbackFn, ccm_residuals, closed_loop
 from cac.certificates.metric import MetricGenerator
 from cac.sim.references import uniform
-from cac.sim.step_rule import clip_control
 from cac.sim.tracking import Observation
 from cac.systems.base import ControlAffineSystem
 
@@ -65,12 +64,21 @@ def condition_stats(
     metric and this control u. The part of C_M along the columns of W·B⊥, which span the null
     space of (MB)ᵀ, does not depend on K; by Finsler's lemma a K exists iff that part,
     (WB⊥)ᵀC_M(WB⊥), is ≺ 0. Where C_M ≺ 0 fails but this holds, the policy's gains are to
-    blame; where this fails too, the metric (or λ) is."""
+    blame; where this fails too, the metric (or λ) is.
+
+    Every figure above is the smooth loop's (Eq. 3 with the policy's unclipped u and its gain
+    K). ``C_M_applied_negative_fraction`` takes C_M ≺ 0 on the loop the plant runs
+    (:meth:`~cac.certificates.ccm.ClosedLoop.applied`: u clipped to U, no gain on a saturated
+    input), and ``saturated_fraction`` counts the states where some input saturates. Where the
+    two certificates differ, the smooth one certifies gains the plant does not apply. The clip
+    to X is left out of both; :func:`realised_contraction` accounts for it."""
     x, x_ref, u_ref, t = (field.float() for field in states)
     loop = closed_loop(model, x, x_ref, u_ref, policy, t).detached()
+    applied = loop.applied(model)
     with torch.no_grad():
         res = ccm_residuals(cmg.W, loop, x, lam)
         slow = ccm_residuals(cmg.W, loop, x, lam / 10)
+        plant = ccm_residuals(cmg.W, applied, x, lam)
 
     def largest(C: Tensor) -> Tensor:
         return torch.linalg.eigvalsh(0.5 * (C + C.transpose(-1, -2)))[..., -1]
@@ -87,6 +95,8 @@ def condition_stats(
         "C_M_negative_fraction": float((top_M < 0).float().mean()),
         "C_M_negative_fraction_lam_over_10": float((largest(slow.C_M) < 0).float().mean()),
         "C_M_attainable_fraction": float((top_free < 0).float().mean()),
+        "C_M_applied_negative_fraction": float((largest(plant.C_M) < 0).float().mean()),
+        "saturated_fraction": float((applied.u != loop.u).any(-1).float().mean()),
         "C_W1_negative_fraction": float((top_W1 < 0).float().mean()),
         "C_M_max_eig": _quantiles(top_M),
         "C_W1_max_eig": _quantiles(top_W1),
@@ -126,10 +136,8 @@ def realised_contraction(
         raise ValueError("every episode needs at least one step and its final state")
     Phi = torch.eye(n).expand(E, n, n).clone()
     for k in range(int(steps.max())):
-        loop = closed_loop(model, x[:, k], x_ref[:, k], u_ref[:, k], policy, t[:, k]).detached()
-        applied = clip_control(model, loop.u)
-        free = (applied == loop.u).to(loop.K.dtype)
-        loop = loop._replace(u=applied, K=loop.K * free[..., None])
+        loop = closed_loop(model, x[:, k], x_ref[:, k], u_ref[:, k], policy, t[:, k])
+        loop = loop.detached().applied(model)
         # The step clips to X: a coordinate it holds at a bound forgets its perturbation.
         bounds = model.bounds(x[:, k])
         ahead = model.wrap(x[:, k] + dt * loop.xdot)

@@ -160,7 +160,8 @@ def format_report(report: dict[str, Any]) -> str:
     fit = report.get("fit")
     if fit is not None:
         lines.append(
-            f"metric fitted to the controller ({fit['start']}, {fit['steps']} steps under "
+            f"metric fitted to the controller's {fit.get('loop', 'smooth')} loop "
+            f"({fit['start']}, {fit['steps']} steps under "
             f"{fit['model']}, {fit['states']} visited {fit['bank']}-bank states): C_M≺0 there "
             f"{fit['fraction_before']:.1%} → {fit['fraction_after']:.1%}"
         )
@@ -170,8 +171,8 @@ def format_report(report: dict[str, Any]) -> str:
             "C_W1, C_W2 are shown for reference only)"
         )
     lines.append(
-        f"{'states':<11}{'model':<9}{'C_M≺0':>7}{'@λ/10':>7}{'any K':>7}{'loop<−λ':>8}"
-        f"{'C_W1≺0':>8}"
+        f"{'states':<11}{'model':<9}{'C_M≺0':>7}{'@λ/10':>7}{'any K':>7}{'applied':>8}"
+        f"{'sat':>6}{'loop<−λ':>8}{'C_W1≺0':>8}"
         f"{'λmax C_M med/p95':>22}{'λmax C_W1 med/p95':>22}{'‖C_W2‖ med/p95':>20}{'W span':>8}"
     )
     for set_name in ("uniform", "trajectory"):
@@ -181,6 +182,7 @@ def format_report(report: dict[str, Any]) -> str:
                 f"{set_name:<11}{model_name:<9}{s['C_M_negative_fraction']:>7.1%}"
                 f"{s['C_M_negative_fraction_lam_over_10']:>7.1%}"
                 f"{s['C_M_attainable_fraction']:>7.1%}"
+                f"{s['C_M_applied_negative_fraction']:>8.1%}{s['saturated_fraction']:>6.0%}"
                 f"{s['closed_loop_contracting_fraction']:>8.1%}"
                 f"{s['C_W1_negative_fraction']:>8.1%}"
                 f"{m['median']:>11.3g}/{m['p95']:<10.3g}{w1['median']:>11.3g}/{w1['p95']:<10.3g}"
@@ -197,7 +199,9 @@ def format_report(report: dict[str, Any]) -> str:
             )
     lines.append(
         "C_M≺0 at λ and at λ/10; any K: states where some gain would make C_M ≺ 0 with this "
-        "metric and control (Finsler's lemma); loop<−λ: states where every eigenvalue of the "
+        "metric and control (Finsler's lemma); applied: C_M≺0 on the loop the plant runs (u "
+        "clipped to U, no gain on a saturated input); sat: states where some input saturates; "
+        "loop<−λ: states where every eigenvalue of the "
         "closed loop's Jacobian A + BK has real part below −λ; W span: max λ_max(W) ÷ min λ_min(W) "
         "over the states"
     )

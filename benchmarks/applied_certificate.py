@@ -160,25 +160,31 @@ def main(argv: list[str] | None = None) -> int:
         name, system, algo, seed = key.split("/")
         return (roots[name] / "runs" / system / algo / f"seed{seed}" / "summary.json").is_file()
 
+    command = " ".join(["python", *sys.argv])
+
     def compute(key: str) -> dict[str, Any]:
         name, system, algo, seed = key.split("/")
-        return run_cell(roots[name], system, algo, int(seed), steps_for(int(seed)))
+        cell = run_cell(roots[name], system, algo, int(seed), steps_for(int(seed)))
+        return {**cell, "command": command}
 
     data = cached_cells(
         out.with_suffix(".json"),
         [] if args.report_only else [k for k in keys if finished(k)],
         compute,
-        " ".join(["python", *sys.argv]),
+        command,
         stale=lambda cell: cell["fit_steps"] < steps_for(cell["seed"]),
     )
+    shown = [data["cells"][k] for k in keys if k in data["cells"]]
+    commands = sorted({c.get("command", "?") for c in shown})
     lines = [
         "# Issue 12: the certificate of the loop the plant runs (the control clipped to U)",
         "",
-        f"Command: `{' '.join(['python', *sys.argv])}` (see the script's docstring for the "
-        "protocol). On 1 024 states each policy visits on the test bank, true model: median "
-        "(min–max) over seeds. *Smooth*: Eq. (3) with the policy's unclipped u and gain, as "
-        "the CMG loss takes it. *Applied*: u clipped to U and no gain on a saturated input, "
-        "as the plant runs it.",
+        "Commands that computed these cells: "
+        + "; ".join(f"`{c}`" for c in commands)
+        + " (see the script's docstring for the protocol). On 1 024 states each policy visits "
+        "on the test bank, true model: median (min–max) over seeds. *Smooth*: Eq. (3) with "
+        "the policy's unclipped u and gain, as the CMG loss takes it. *Applied*: u clipped to "
+        "U and no gain on a saturated input, as the plant runs it.",
         "",
         *summarise(data["cells"], keys),
         "",

@@ -14,9 +14,10 @@ No metric is needed, so every method is measured alike.
 
 For each level: Spearman's ρ over the study's runs (all methods pooled) between the test MAUC
 the study measured there and (a) the rate at the nominal plant, (b) the rate at that level's
-plant. ``A+B`` pools studies A and B of the same constant (other runs). ρ < 0 says the
-faster a loop contracts, the lower (better) its MAUC. Cells (run, level) are cached in the
-JSON (an interrupted run resumes); writes
+plant; and, for a method with at least 5 runs there, the same ρ over its runs alone, whose
+rates differ by seed only. ``A+B`` pools studies A and B of the same constant (other runs).
+ρ < 0 says the faster a loop contracts, the lower (better) its MAUC. Cells (run, level) are
+cached in the JSON (an interrupted run resumes); writes
 ``benchmarks/results/contraction_under_mismatch.{md,json}``.
 """
 
@@ -36,6 +37,8 @@ from cac.io import write_text
 from cac.runtime import cached_cells
 
 EPISODES = 100
+WITHIN_MIN = 5
+"""Runs a method needs in a study for its own (within-method) ρ to be shown."""
 
 
 def rate_cell(run: str, name: str, factor: float) -> dict[str, Any]:
@@ -83,7 +86,8 @@ def study_rows(paths: list[Path]) -> tuple[str, dict[str, dict[float, float]], d
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
-        "--studies", default="pvtol-mass+pvtol-mass-no-penalty,turtlebot-c1,quadrotor-gravity"
+        "--studies",
+        default="pvtol-mass+pvtol-mass-no-penalty,pvtol-mass-10-seeds,turtlebot-c1,quadrotor-gravity",
     )
     parser.add_argument("--root", default="benchmarks/results/robustness-v3")
     parser.add_argument("--out", default="benchmarks/results/contraction_under_mismatch")
@@ -145,8 +149,25 @@ def main(argv: list[str] | None = None) -> int:
         lines += [
             "| ρ(MAUC, nominal rate) | | " + " | ".join(f"{r:+.2f}" for r in rho_nominal) + " |",
             "| ρ(MAUC, rate at the level) | | " + " | ".join(f"{r:+.2f}" for r in rho_level) + " |",
-            "",
         ]
+        # Within one method the rates differ by seed only: no method-level confound.
+        for group in sorted(set(method.values())):
+            members = [run for run in runs if method[run] == group]
+            if len(members) < WITHIN_MIN:
+                continue
+            within = [
+                spearman(
+                    [cells[f"{run}|{name}|{lv}"]["rate_median"] for run in members],
+                    [mauc[run][lv] for run in members],
+                )
+                for lv in levels
+            ]
+            lines.append(
+                f"| ρ within {group} ({len(members)} runs), rate at the level | | "
+                + " | ".join(f"{r:+.2f}" for r in within)
+                + " |"
+            )
+        lines.append("")
     lines += [f"- {k}: {v}" for k, v in data.get("machine", {}).items()]
     write_text(out.with_suffix(".md"), "\n".join(lines) + "\n")
     print("\n".join(lines))

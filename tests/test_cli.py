@@ -160,6 +160,12 @@ def test_certify_report_with_and_without_policy(tmp_path, capsys):
     report = _json(capsys)
     assert report == json.loads((tmp_path / "c.json").read_text())
     assert report["controller"].startswith("open loop")
+    again = [*base, "--samples", "64", "--json", "--out", str(tmp_path / "c.json")]
+    assert main(again) == 2
+    assert "c.json exists; choose another --out, or pass --force" in capsys.readouterr().err
+    assert main([*again, "--force"]) == 0 and _json(capsys) == report
+    assert main([*base, "--force"]) == 2
+    assert "--force lets --save-metric or --out replace a file" in capsys.readouterr().err
     for states in ("uniform", "trajectory"):
         for model in ("learned", "true"):
             s = report[states][model]

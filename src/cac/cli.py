@@ -208,14 +208,18 @@ def cmd_certify(args: argparse.Namespace) -> int:
     ):
         if given is not None and not fitting:
             raise ValueError(f"{flag} sets the fit: give --fit-steps too")
-    if args.save_metric is not None:
-        if not fitting:
-            raise ValueError("--save-metric saves a fitted metric: give --fit-steps too")
-        target = Path(args.save_metric)
+    if args.save_metric is not None and not fitting:
+        raise ValueError("--save-metric saves a fitted metric: give --fit-steps too")
+    if args.force and args.save_metric is None and args.out is None:
+        raise ValueError("--force lets --save-metric or --out replace a file: give one of them")
+    for flag, given in (("--save-metric", args.save_metric), ("--out", args.out)):
+        if given is None:
+            continue
+        target = Path(given)
         if target.is_dir():
-            raise ValueError(f"--save-metric {target} is a directory; give a file path")
+            raise ValueError(f"{flag} {target} is a directory; give a file path")
         if target.exists() and not args.force:
-            raise ValueError(f"{target} exists; choose another --save-metric, or pass --force")
+            raise ValueError(f"{target} exists; choose another {flag}, or pass --force")
     policy = None if args.policy is None else load_feedback_policy(args.policy)
     # A policy names its system as the run does (module:Class for a user's own robot).
     policy_system = None if policy is None else system_name(policy.config.system)
@@ -861,7 +865,9 @@ def build_parser() -> argparse.ArgumentParser:
         "gain, Eq. 3) or applied (u clipped to U, no gain on a saturated input; default: smooth)",
     )
     p.add_argument("--save-metric", help="write the fitted metric to this file")
-    p.add_argument("--force", action="store_true", help="let --save-metric replace a file")
+    p.add_argument(
+        "--force", action="store_true", help="let --save-metric and --out replace their files"
+    )
     p.add_argument("--out", help="also write the report as JSON to this file")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_certify)

@@ -9,7 +9,7 @@ saturates the plant applies a constant and no gain at all. For each finished run
 ``--runs`` root (``runs/SYSTEM/ALGO/seedS``), on 1 024 states the policy visits on the test
 bank (seed = the run's seed), true model:
 
-- the fraction of states where some input saturates (every method);
+- the fraction of states where some input saturates (every method; each input's in the JSON);
 - with a run's own ``metric.pt`` (CAC), C_M ≺ 0 at the run's λ on the smooth loop and on the
   applied one (u clipped to U, K's rows zero for saturated inputs;
   :meth:`cac.certificates.ccm.ClosedLoop.applied`);
@@ -36,7 +36,6 @@ import torch
 from cac.io import write_text
 from cac.runtime import cached_cells
 
-FIT_STATES = 8192
 TEST_STATES = 1024
 METHODS = ("cac", "ppo", "cac-fixed-metric")
 
@@ -47,7 +46,12 @@ def run_cell(root: Path, system: str, algo: str, seed: int, fit_steps: int) -> d
     from cac.certificates.fit import MetricFitConfig, fresh_metric
     from cac.certificates.metric import MetricGenerator, load_metric
     from cac.certificates.statistics import condition_stats
-    from cac.experiments.certify import fit_to_controller, load_feedback_policy, trajectory_states
+    from cac.experiments.certify import (
+        FIT_STATES,
+        fit_to_controller,
+        load_feedback_policy,
+        trajectory_states,
+    )
     from cac.rundir import RunPaths
     from cac.sim.step_rule import clip_control
     from cac.systems import make_system

@@ -1,4 +1,4 @@
-"""Does contraction buy robustness? The contraction each loop keeps on a mismatched plant.
+"""Does robustness go with contraction? The contraction each loop keeps on a mismatched plant.
 
     python benchmarks/contraction_under_mismatch.py --studies pvtol-mass,turtlebot-c1
         [--root benchmarks/results/robustness-v3] [--report-only]
@@ -6,7 +6,8 @@
 The paper's claim is that a contracting closed loop is robust. For each model-mismatch study of
 ``cac robustness`` (``ROOT/STUDY/robustness.csv``, ``--vary param:NAME``: the plant's constant
 NAME scaled by each level), every run's policy is rolled out on 100 test-bank references (the
-first initial error of each) of the *perturbed* plant, and the simulator's step is linearised
+first initial error of each; the references are the nominal system's, as ``cac robustness``
+scores it) tracked by the *perturbed* plant, and the simulator's step is linearised
 along the episodes as ``cac certify`` does (:func:`cac.certificates.statistics.
 realised_contraction`: Euler, K zero where the control saturates, rows zero where the clip to X
 holds a coordinate): the realised Euclidean rate −ln σ_max(Φ_T) / (T·dt), median over episodes.
@@ -52,9 +53,10 @@ def rate_cell(run: str, name: str, factor: float) -> dict[str, Any]:
     policy = load_feedback_policy(paths.policy)
     system = make_system(Path(run).parts[-3])
     plant = system.with_params(**{name: getattr(system.params, name) * factor})
-    trajectory, steps = episode_trajectories(plant, policy, EPISODES)
+    # The references are the nominal system's, as ``cac robustness`` scores the perturbed plant.
+    trajectory, steps = episode_trajectories(system, policy, EPISODES, plant=plant)
     report = realised_contraction(plant, None, trajectory, steps, policy.mean, plant.spec.dt, 0.5)
-    return {name: report["euclidean"][name] for name in ("rate_median", "rate_p05")}
+    return {"rate_median": report["euclidean"]["rate_median"]}
 
 
 def spearman(a: list[float], b: list[float]) -> float:
@@ -110,12 +112,14 @@ def main(argv: list[str] | None = None) -> int:
         return rate_cell(run, name, float(level))
 
     out = Path(args.out)
-    command = " ".join(["python", *sys.argv])
+    # The cells, and so the report, are the same with --report-only: name the computing command.
+    command = " ".join(["python", *(a for a in sys.argv if a != "--report-only")])
     todo = [] if args.report_only else keys
     data = cached_cells(out.with_suffix(".json"), todo, compute, command)
     cells = data["cells"]
     lines = [
-        "# Issue 12: does contraction buy robustness? The loops' contraction on a mismatched plant",
+        "# Issue 12: does robustness go with contraction? The loops' contraction on a "
+        "mismatched plant",
         "",
         f"Command: `{command}` (see the script's docstring for the protocol). Rate: the realised "
         "Euclidean contraction rate (1/s), median over 100 test-bank episodes of the plant at "

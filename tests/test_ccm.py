@@ -510,36 +510,43 @@ def test_structured_metric_checkpoint_round_trip(tmp_path):
     torch.testing.assert_close(loaded.W(x), cmg.W(x))
 
 
-def test_actor_certificate_penalty_is_the_certificate_of_the_current_policy():
-    """The penalty equals relu(λ_max(C_M)/m̄ + ε) of Eq. (3) with the policy's u and K taken by
-    closed_loop, and its gradient reaches the actor (through u and K) but not the critic."""
+def _penalty(system, x, x_ref, u_ref, t, plant=None):
+    """The actor's certificate penalty (weight 3, ε = 0.05, m̄ = 2) of a fresh policy at the
+    given states of one seed under a fresh CMG: (penalty, the PPO stack, the CMG, the policy)."""
     from cac.algos.cac import actor_certificate_penalty
     from cac.models.policy import Critic, GaussianPolicy, PolicyConfig
     from cac.rl.ppo import PPO, PPOConfig
     from cac.sim.tracking import Observation
 
-    tb = make_system("turtlebot")
-    generator = torch.Generator().manual_seed(9)
-    torch.manual_seed(9)
-    x = random_states(tb, 6, generator).float()
-    x_ref, u_ref = (a.float() for a in _reference(tb, x.double(), generator))
-    t = torch.rand(6, 1, generator=generator)
-    policy = GaussianPolicy(PolicyConfig("turtlebot"), tb)
-    stack = PPO(policy, Critic(tb), PPOConfig()).stack
-    cmg = MetricGenerator.for_system(tb)
+    policy = GaussianPolicy(PolicyConfig(system.name), system)
+    stack = PPO(policy, Critic(system), PPOConfig()).stack
+    cmg = MetricGenerator.for_system(system)
     with torch.no_grad():
-        terms = feedback_terms(cmg.W, closed_loop(tb, x, x_ref, u_ref), x, LAM)
-    scale = torch.tensor([2.0])
+        terms = feedback_terms(cmg.W, closed_loop(system, x, x_ref, u_ref), x, LAM)
     obs = Observation(*(a.unsqueeze(0) for a in (x, x_ref, u_ref, t)))
     penalty = actor_certificate_penalty(
         obs,
         stack.features(obs),
         feedback_jacobian(policy.encoder, x, x_ref, u_ref, t).detach().unsqueeze(0),
         terms._make(a.unsqueeze(0) for a in terms),
-        scale,
+        torch.tensor([2.0]),
         weight=3.0,
         margin=0.05,
+        plant=plant,
     )(stack)
+    return penalty, stack, cmg, policy
+
+
+def test_actor_certificate_penalty_is_the_certificate_of_the_current_policy():
+    """The penalty equals relu(λ_max(C_M)/m̄ + ε) of Eq. (3) with the policy's u and K taken by
+    closed_loop, and its gradient reaches the actor (through u and K) but not the critic."""
+    tb = make_system("turtlebot")
+    generator = torch.Generator().manual_seed(9)
+    torch.manual_seed(9)
+    x = random_states(tb, 6, generator).float()
+    x_ref, u_ref = (a.float() for a in _reference(tb, x.double(), generator))
+    t = torch.rand(6, 1, generator=generator)
+    penalty, stack, cmg, policy = _penalty(tb, x, x_ref, u_ref, t)
 
     loop = closed_loop(tb, x, x_ref, u_ref, policy.mean, t)
     with torch.no_grad():
@@ -560,11 +567,6 @@ def test_actor_certificate_penalty_on_the_applied_loop_has_no_gain_where_saturat
     """With ``plant``, u* far above U saturates every input: the penalty is the certificate of
     the constant control u_max without gain (closed_loop's open loop there), and no gradient
     reaches the actor."""
-    from cac.algos.cac import actor_certificate_penalty
-    from cac.models.policy import Critic, GaussianPolicy, PolicyConfig
-    from cac.rl.ppo import PPO, PPOConfig
-    from cac.sim.tracking import Observation
-
     car = make_system("car")
     generator = torch.Generator().manual_seed(4)
     torch.manual_seed(4)
@@ -572,22 +574,7 @@ def test_actor_certificate_penalty_on_the_applied_loop_has_no_gain_where_saturat
     x_ref, _ = (a.float() for a in _reference(car, x.double(), generator))
     u_ref = (10 * car.u_max).float().expand(6, -1)
     t = torch.rand(6, 1, generator=generator)
-    policy = GaussianPolicy(PolicyConfig("car"), car)
-    stack = PPO(policy, Critic(car), PPOConfig()).stack
-    cmg = MetricGenerator.for_system(car)
-    with torch.no_grad():
-        terms = feedback_terms(cmg.W, closed_loop(car, x, x_ref, u_ref), x, LAM)
-    obs = Observation(*(a.unsqueeze(0) for a in (x, x_ref, u_ref, t)))
-    penalty = actor_certificate_penalty(
-        obs,
-        stack.features(obs),
-        feedback_jacobian(policy.encoder, x, x_ref, u_ref, t).detach().unsqueeze(0),
-        terms._make(a.unsqueeze(0) for a in terms),
-        torch.tensor([2.0]),
-        weight=3.0,
-        margin=0.05,
-        plant=car,
-    )(stack)
+    penalty, stack, cmg, _ = _penalty(car, x, x_ref, u_ref, t, plant=car)
 
     u_max = car.u_max.float().expand(6, -1)
     with torch.no_grad():

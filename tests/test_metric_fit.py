@@ -282,6 +282,17 @@ def test_the_applied_loop_has_no_gain_on_a_saturated_input():
     du, dK = torch.autograd.grad((clipped.sum() + gain.sum()), (u, K))
     torch.testing.assert_close(du, inside[..., None])
     torch.testing.assert_close(dK, inside[..., None, None].expand(2, 2, 1, 2))
+    # Row by row: with two inputs, only the saturated one loses its gain.
+    from cac.systems import make_system
+
+    car = make_system("car")
+    u = torch.stack([car.u_max * 2, car.u_max * 0.5]).T.float()  # (m = 2, 2): one of each
+    K = torch.ones(2, 2, car.n)
+    clipped, gain = applied_control(car, u, K)
+    torch.testing.assert_close(clipped[:, 0], car.u_max.float())
+    torch.testing.assert_close(clipped[:, 1], u[:, 1])
+    torch.testing.assert_close(gain[:, 0], torch.zeros(2, car.n))
+    torch.testing.assert_close(gain[:, 1], torch.ones(2, car.n))
 
 
 def test_the_applied_certificate_is_the_open_loops_where_the_control_saturates():
@@ -309,3 +320,31 @@ def test_the_applied_certificate_is_the_open_loops_where_the_control_saturates()
         assert stats["C_M_negative_fraction"] == 1.0
         assert stats["saturated_fraction"] == pytest.approx(saturated, abs=0.02)
         assert stats["C_M_applied_negative_fraction"] == pytest.approx(1 - saturated, abs=0.02)
+
+
+def test_the_fit_takes_the_loop_it_is_asked_for():
+    """With a metric fitted to the smooth loop of u = −Kx, which saturates on part of
+    [−3, 3]², the fit's starting fractions are condition_stats' smooth and applied
+    certificates of that metric, which differ there."""
+    import copy
+
+    from cac.certificates.statistics import condition_stats
+
+    system = Linear()
+    cmg = fresh_metric(system, 0)
+    config = MetricFitConfig(steps=400, batch=256, lr=3e-3)
+    fit_feedback_metric(cmg, system, _states(1024, 1), _gain, LAM, config, torch.Generator())
+    states = _states(512, 4)
+    before = {}
+    for loop in ("smooth", "applied"):
+        config = MetricFitConfig(steps=1, lr=1e-9, loop=loop)
+        fit = fit_feedback_metric(
+            copy.deepcopy(cmg), system, states, _gain, LAM, config, torch.Generator()
+        )
+        before[loop] = fit.fraction_before
+    stats = condition_stats(system, cmg, states, _gain, LAM)
+    assert stats["saturated_fraction"] > 0.1
+    assert before["smooth"] == stats["C_M_negative_fraction"] == 1.0
+    assert before["applied"] == stats["C_M_applied_negative_fraction"] < 1.0
+    with pytest.raises(ValueError, match="loop must be one of smooth, applied"):
+        MetricFitConfig(loop="clipped")

@@ -456,21 +456,45 @@ def test_actor_certificate_penalty_is_logged_and_changes_training(tmp_path):
     assert not runs["cmg"].equals(runs["identity"])
 
 
-def test_the_applied_loop_option_trains_and_is_validated(tmp_path):
-    """``cac.certificate_loop = "applied"`` runs the CMG, the actor's penalty and the checkpoint
-    certificate on the loop the plant runs; another value is refused by name."""
-    summary = _train(
-        tmp_path,
-        "applied",
-        **{
-            "cac.certificate_loop": "applied",
-            "cac.actor_certificate": 1.0,
-            "cac.checkpoint_certificate": 0.5,
-        },
-    ).train()
-    logged = pd.read_csv(tmp_path / "applied" / "metrics.csv")
+@pytest.mark.parametrize("loop", ["smooth", "applied"])
+def test_the_certificate_loop_reaches_the_cmg_the_penalty_and_the_checkpoint(
+    tmp_path, monkeypatch, loop
+):
+    """``cac.certificate_loop = "applied"`` gives the CMG the plant's loop, the actor's penalty
+    the plant's control and gain, and the checkpoint choice the applied certificate; "smooth"
+    none of them. Spies record the calls; condition_stats returns distinct figures per loop."""
+    import cac.algos.cac as cac_module
+    from cac.certificates.ccm import ClosedLoop
+
+    calls: list[str] = []
+    applied, control = ClosedLoop.applied, cac_module.applied_control
+
+    def loop_spy(self, system):
+        calls.append("cmg")
+        return applied(self, system)
+
+    def control_spy(*args):
+        calls.append("penalty")
+        return control(*args)
+
+    monkeypatch.setattr(ClosedLoop, "applied", loop_spy)
+    monkeypatch.setattr(cac_module, "applied_control", control_spy)
+    figures = {"C_M_negative_fraction": 0.25, "C_M_applied_negative_fraction": 0.75}
+    monkeypatch.setattr(cac_module, "condition_stats", lambda *a, **k: figures)
+    overrides = {
+        "cac.certificate_loop": loop,
+        "cac.actor_certificate": 1.0,
+        "cac.checkpoint_certificate": 0.5,
+    }
+    summary = _train(tmp_path, loop, **overrides).train()
+    logged = pd.read_csv(tmp_path / loop / "metrics.csv")
     assert logged["regulariser"].notna().all() and math.isfinite(summary["mauc_mean"])
-    assert logged["validation_C_M_fraction"].dropna().between(0, 1).all()
+    expected = 0.75 if loop == "applied" else 0.25
+    assert (logged["validation_C_M_fraction"].dropna() == expected).all()
+    assert set(calls) == ({"cmg", "penalty"} if loop == "applied" else set())
+
+
+def test_the_certificate_loop_is_validated():
     with pytest.raises(ValueError, match=r"cac\.certificate_loop must be one of smooth, applied"):
         preset_config("cac", "car", "smoke", **{"cac.certificate_loop": "clipped"})
 

@@ -251,8 +251,8 @@ def cmd_certify(args: argparse.Namespace) -> int:
     if fitting:
         config = MetricFitConfig(
             steps=args.fit_steps,
-            loop=args.fit_loop or "smooth",
             **({} if args.fit_lr is None else {"lr": args.fit_lr}),
+            **({} if args.fit_loop is None else {"loop": args.fit_loop}),
         )
         states = FIT_STATES if args.fit_states is None else args.fit_states
         start = args.metric or "fresh"

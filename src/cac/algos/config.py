@@ -115,9 +115,12 @@ class CACConfig:
     """The closed loop whose C_M the CMG loss, the actor's certificate penalty and the
     certificate-aware checkpoint choice take: ``smooth`` (Eq. 3 with the policy's unclipped u
     and K = ∂u/∂x) or ``applied`` (the loop the plant runs: u clipped to U, and no gain on a
-    saturated input; :meth:`cac.certificates.ccm.ClosedLoop.applied`). On the NeuralLander an
-    input saturates on most visited states, so the smooth certificate there is of gains the
-    plant does not apply (``benchmarks/results/applied_certificate.md``)."""
+    saturated input; :meth:`cac.certificates.ccm.ClosedLoop.applied`), whose certificate the
+    ``validation_C_M_fraction`` of ``metrics.csv`` then is. On the NeuralLander an input
+    saturates on most visited states, so the smooth certificate there is of gains the plant
+    does not apply (``benchmarks/results/applied_certificate.md``). On the applied loop the
+    penalty passes no gradient through a saturated input, so it cannot pull the policy out of
+    saturation."""
 
     def __post_init__(self) -> None:
         if not 0 <= self.checkpoint_certificate <= 1:

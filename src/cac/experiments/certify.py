@@ -66,10 +66,13 @@ def episode_trajectories(
     policy: GaussianPolicy | C3MController | None,
     episodes: int,
     bank_name: str = "test",
+    plant: ControlAffineSystem | None = None,
 ) -> tuple[Observation, Tensor]:
-    """The controller's whole episodes on up to ``episodes`` references of a bank, the first
-    initial error of each (references spread evenly over the bank): the observations at every
-    step, fields (E, L + 1, ·), and the steps T it acted in each, (E,)."""
+    """The controller's whole episodes on up to ``episodes`` references of ``system``'s bank,
+    the first initial error of each (references spread evenly over the bank), tracked on
+    ``plant`` (a perturbed copy of ``system``, as ``cac robustness`` scores it; None: the
+    system itself): the observations at every step, fields (E, L + 1, ·), and the steps T it
+    acted in each, (E,)."""
     bank = make_bank(system, bank_name)
     refs = bank.references.size
     chosen = torch.linspace(0, refs - 1, min(episodes, refs)).round().long().unique()
@@ -78,7 +81,7 @@ def episode_trajectories(
         bank.system, bank.split, bank.references, bank.ref_index[index], bank.x_err[index]
     )
     controller = OpenLoop(system.m) if policy is None else PolicyController(policy)
-    r = rollout(system, controller, bank)
+    r = rollout(system if plant is None else plant, controller, bank)
     E, K = r.x.shape[0], r.x.shape[1]
     step = torch.arange(K).expand(E, K)
     ref = bank.ref_index[:, None].expand(E, K)

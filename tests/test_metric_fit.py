@@ -348,3 +348,27 @@ def test_the_fit_takes_the_loop_it_is_asked_for():
     assert before["applied"] == stats["C_M_applied_negative_fraction"] < 1.0
     with pytest.raises(ValueError, match="loop must be one of smooth, applied"):
         MetricFitConfig(loop="clipped")
+
+
+def test_realised_contraction_of_a_fast_expanding_loop_neither_overflows_nor_loses_its_rate():
+    """u = −Kx with K = (0, −180.5) gives J = [[0, 1], [−1, 180]], so I + dt·J has spectral
+    radius ~10: over 40 steps Φ_T ~ 10⁴⁰ overflows float32. The rate is still the float64
+    closed form −ln σ_max((I + dt·J)⁴⁰) / (40·dt) ≈ −ln 10 / dt."""
+    from cac.certificates.statistics import realised_contraction
+
+    system, dt, T = Linear(), 0.05, 40
+    K = torch.tensor([[0.0, -180.5]])
+
+    def steep(x, x_ref, u_ref, t):
+        return -(x - x_ref) @ K.T.to(x)
+
+    x = torch.full((1, T + 1, 2), 1e-4)  # |u| ≤ 0.02: no saturation, well inside X
+    zeros = torch.zeros(1, T + 1, 1)
+    trajectory = Observation(x, torch.zeros_like(x), zeros, zeros)
+    report = realised_contraction(system, None, trajectory, torch.tensor([T]), steep, dt, 0.5)
+    J = Linear.A - Linear.constant_B @ K.double()
+    Phi = torch.linalg.matrix_power(torch.eye(2, dtype=torch.float64) + dt * J, T)
+    expected = -torch.log(torch.linalg.matrix_norm(Phi, ord=2)) / (T * dt)
+    assert float(expected) < -40
+    got = torch.tensor(report["euclidean"]["rate_median"], dtype=torch.float64)
+    torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-4)

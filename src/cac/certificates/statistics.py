@@ -135,6 +135,9 @@ def realised_contraction(
     if int(steps.min()) < 1 or x.shape[1] <= int(steps.max()):
         raise ValueError("every episode needs at least one step and its final state")
     Phi = torch.eye(n).expand(E, n, n).clone()
+    # σ_max(cΦ) = c·σ_max(Φ): Φ is kept at unit norm and log c carried aside, so a loop that
+    # expands fast (a high-gain policy) overflows neither float32 nor the rate.
+    log_scale = torch.zeros(E, dtype=torch.float64)
     for k in range(int(steps.max())):
         loop = closed_loop(model, x[:, k], x_ref[:, k], u_ref[:, k], policy, t[:, k])
         loop = loop.detached().applied(model)
@@ -144,10 +147,14 @@ def realised_contraction(
         inside = ((ahead >= bounds.x_min) & (ahead <= bounds.x_max)).to(loop.K.dtype)
         step = inside[..., None] * (torch.eye(n) + dt * (loop.A + loop.B @ loop.K))
         Phi = torch.where((k < steps)[:, None, None], step @ Phi, Phi)
-    duration = steps.float() * dt
+        norm = torch.linalg.matrix_norm(Phi)
+        scale = torch.where(norm > 0, norm, torch.ones_like(norm))  # Φ = 0 stays 0
+        Phi = Phi / scale[:, None, None]
+        log_scale += torch.log(scale).double()
+    duration = steps.double() * dt
 
     def figures(gain: Tensor) -> dict[str, Any]:
-        rate = -torch.log(gain) / duration
+        rate = -(torch.log(gain.double()) + log_scale) / duration
         low = torch.quantile(rate.double(), 0.05)
         return {
             "rate_median": float(rate.median()),

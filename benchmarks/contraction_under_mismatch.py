@@ -89,7 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
         "--studies",
-        default="pvtol-mass+pvtol-mass-no-penalty,pvtol-mass-10-seeds,turtlebot-c1,quadrotor-gravity",
+        default="pvtol-mass+pvtol-mass-no-penalty,pvtol-mass-10-seeds+pvtol-mass-no-penalty-10-seeds,"
+        "turtlebot-c1,quadrotor-gravity",
     )
     parser.add_argument("--root", default="benchmarks/results/robustness-v3")
     parser.add_argument("--out", default="benchmarks/results/contraction_under_mismatch")

@@ -15,8 +15,8 @@ again when they changed); CMG steps and wall time. Per (system, method): the mea
 with its 95% CI over seeds, the interquartile mean, the median over seeds of the fraction of
 visited states where C_M ≺ 0 and where the closed loop contracts at rate λ. Writes
 ``benchmarks/results/contraction.{md,json}``;
-``cac report benchmarks/runs/contraction --out benchmarks/results/report`` writes Table 1 from
-the same runs.
+``cac report benchmarks/runs/contraction --out benchmarks/results/report --force`` writes Table 1
+from the same runs (``--force``: it replaces the report there).
 """
 
 from __future__ import annotations

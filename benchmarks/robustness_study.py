@@ -7,7 +7,7 @@ and delay, and the TurtleBot sim-to-real protocol, on the runs of ``benchmarks/c
 Evaluates only (nothing is trained): each study is one ``cac robustness`` over seeds 0 … S−1 of
 every method, written to ``benchmarks/results/robustness-v2/SYSTEM-STUDY/``, and one
 ``cac sim2real`` to ``benchmarks/results/robustness-v2/sim2real/``. A study whose runs are not
-all finished is skipped and named.
+all finished is skipped and named. A study written before is replaced (``--force``).
 """
 
 from __future__ import annotations
@@ -62,10 +62,10 @@ def main(argv: list[str] | None = None) -> int:
             continue
         name = f"{system}-{vary.replace('param:', '')}"
         argv_ = ["robustness", *found, "--vary", vary, "--levels", levels]
-        status |= cac([*argv_, "--out", str(args.out / name)])
+        status |= cac([*argv_, "--out", str(args.out / name), "--force"])
     found = runs("turtlebot") if "turtlebot" in wanted else None
     if found is not None:
-        status |= cac(["sim2real", *found, "--out", str(args.out / "sim2real")])
+        status |= cac(["sim2real", *found, "--out", str(args.out / "sim2real"), "--force"])
     return status
 
 

@@ -50,6 +50,11 @@ def test_onnx_graph_matches_the_torch_policy(tmp_path, capsys, name, algo):
     out = tmp_path / f"{name}.onnx"
     assert main(["export", str(run), "--out", str(out), "--json"]) == 0
     meta = json.loads(capsys.readouterr().out)
+    out.unlink()  # the metadata left alone is replaced only with --force too
+    assert main(["export", str(run), "--out", str(out)]) == 2
+    assert f"{out}.json exists; choose another --out, or pass --force" in capsys.readouterr().err
+    assert main(["export", str(run), "--out", str(out), "--force", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == meta
     assert meta["system"] == name and [s["name"] for s in meta["state"]] == list(
         system.spec.state_names
     )

@@ -163,11 +163,18 @@ def test_eval_perturb_and_robustness_commands(tmp_path, capsys):
     assert main([*rob, "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)["rows"]
     assert [r["level"] for r in rows] == [0.0, 2.0] and rows[0]["mauc"] == nominal
-    assert {p.name for p in out.iterdir()} == {"robustness.csv", "robustness.md", "robustness.png"}
-    assert main(["robustness", str(run), "--vary", "wind", "--levels", "1", "--out", str(out)]) == 2
+    written = {p.name for p in out.iterdir() if not p.name.startswith(".")}
+    assert written == {"robustness.csv", "robustness.md", "robustness.png"}
+    # A second study into the same --out replaces the first only with --force.
+    assert main(rob) == 2
+    err = capsys.readouterr().err
+    assert "is not empty" in err and "or pass --force" in err
+    again = ["robustness", str(run), "--out", str(out), "--force"]
+    assert main([*again, "--vary", "wind", "--levels", "1"]) == 2
     assert "--vary takes" in capsys.readouterr().err
-    assert main(["robustness", str(run), "--vary", "delay", "--levels", "inf", "--out", str(out)])
+    assert main([*again, "--vary", "delay", "--levels", "inf"]) == 2
     assert "--levels must be finite, got inf" in capsys.readouterr().err
+    assert (out / "robustness.csv").is_file()
     # Every level is checked before the first is evaluated, and a repeated one is refused.
     fresh = ["--out", str(tmp_path / "rob2")]
     for levels, message in (
@@ -231,6 +238,8 @@ def test_sim2real_command(tmp_path, capsys):
     assert cells[5:] == [f"{drawn['mauc'].mean():.2f}", f"{over_seeds:.2f}", f"{over_robots:.2f}"]
     assert "| ppo | smoke | 4,000 | 1 | " in table and table.count("| ppo |") == 2
     assert main(["sim2real", str(car), "--out", str(out)]) == 2
+    assert "is not empty" in capsys.readouterr().err  # the first study is kept
+    assert main(["sim2real", str(car), "--out", str(out), "--force"]) == 2
     assert "the protocol is for the turtlebot" in capsys.readouterr().err
 
 

@@ -263,7 +263,12 @@ def test_yaw_of_a_non_finite_quaternion_is_nan():
 @pytest.mark.parametrize("suffix", [".npz", ".csv"])
 def test_reference_files_round_trip(tmp_path, suffix, capsys):
     out = tmp_path / f"ref{suffix}"
-    assert main(["reference", "--system", "turtlebot", "--out", str(out), "--pattern", "sine"]) == 0
+    argv = ["reference", "--system", "turtlebot", "--out", str(out), "--pattern", "sine"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    assert main(argv) == 2
+    assert "exists; choose another --out, or pass --force" in capsys.readouterr().err
+    assert main([*argv, "--force"]) == 0
     ref = load_reference(out)
     assert ref.system == "turtlebot" and ref.dt == 0.1 and ref.x.shape == (ref.steps + 1, 3)
     again = tmp_path / f"again{suffix}"

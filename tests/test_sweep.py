@@ -382,7 +382,10 @@ def test_report_pools_several_sweeps_and_refuses_one_given_twice(tmp_path, capsy
     assert "| ppo | car | quick | 1,000 | 2 | 2.00 ±" in md and "| c3m | car |" in md
     assert f"`{tmp_path / 'a'}`, `{tmp_path / 'b'}`" in (out / "README.md").read_text()
     capsys.readouterr()
-    assert main(["report", str(tmp_path / "a"), str(tmp_path / "a"), "--out", str(out)]) == 2
+    twice = ["report", str(tmp_path / "a"), str(tmp_path / "a"), "--out", str(out)]
+    assert main(twice) == 2
+    assert "is not empty" in capsys.readouterr().err  # the first report is kept
+    assert main([*twice, "--force"]) == 2
     assert "the same run directory given twice" in capsys.readouterr().err
 
 

@@ -131,6 +131,15 @@ def _results_dir(out: Path, force: bool, replaced: str) -> Iterator[None]:
     lock.release()
 
 
+def _new_files(paths: list[Path], force: bool) -> None:
+    """Refuse to replace any of ``paths`` (a command's output files) unless ``force``."""
+    for path in paths:
+        if path.is_dir():
+            raise ValueError(f"--out {path} is a directory; give a file path")
+        if path.exists() and not force:
+            raise ValueError(f"{path} exists; choose another --out, or pass --force")
+
+
 def cmd_bench_sim(args: argparse.Namespace) -> int:
     from cac.sim.throughput import measure_throughput
     from cac.systems import make_system
@@ -553,13 +562,15 @@ def cmd_robustness(args: argparse.Namespace) -> int:
         raise ValueError(
             f"--levels takes numbers separated by commas, got {args.levels!r}"
         ) from None
-    result = robustness_sweep(args.runs, args.vary, levels, args.out, args.base or "")
+    with _results_dir(Path(args.out), args.force, "its table and figure are replaced"):
+        result = robustness_sweep(args.runs, args.vary, levels, args.out, args.base or "")
     return _print_table_result(result, args.json)
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from cac.deploy.export import export_run
+    from cac.deploy.export import export_run, metadata_path
 
+    _new_files([Path(args.out), metadata_path(args.out)], args.force)
     result = export_run(args.run, args.out, args.format)
     if args.json:
         _print_json(result)
@@ -590,6 +601,7 @@ def cmd_reference(args: argparse.Namespace) -> int:
     ref = ReferenceFile(
         system.name, system.dt, refs.x[index, : length + 1].numpy(), refs.u[index, :length].numpy()
     )
+    _new_files([Path(args.out)], args.force)
     path = save_reference(args.out, ref)
     print(f"wrote {path}: {length} steps of {system.name} (dt {system.dt} s)")
     return 0
@@ -598,14 +610,16 @@ def cmd_reference(args: argparse.Namespace) -> int:
 def cmd_sim2real(args: argparse.Namespace) -> int:
     from cac.experiments.sim2real import sim_to_real
 
-    result = sim_to_real(args.runs, args.out, args.draws, args.pattern, args.seed)
+    with _results_dir(Path(args.out), args.force, "its tables and figure are replaced"):
+        result = sim_to_real(args.runs, args.out, args.draws, args.pattern, args.seed)
     return _print_table_result(result, args.json)
 
 
 def cmd_report(args: argparse.Namespace) -> int:
     from cac.experiments.report import build_report
 
-    result = build_report(args.runs, args.out, args.complete, progress=not args.json)
+    with _results_dir(Path(args.out), args.force, "the report is replaced"):
+        result = build_report(args.runs, args.out, args.complete, progress=not args.json)
     if args.json:
         _print_json(result)
     else:
@@ -975,6 +989,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("runs", nargs="+", help="run directories")
     p.add_argument("--out", required=True, help="directory for the table and the figure")
     p.add_argument(
+        "--force", action="store_true", help="replace the table and figure in a non-empty --out"
+    )
+    p.add_argument(
         "--vary",
         required=True,
         help="disturbance, noise, delay (of the feedback δu), command_delay (of the whole u), "
@@ -989,12 +1006,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("run", help="run directory of a learned controller (cac, ppo, c3m)")
     p.add_argument("--format", default="onnx", choices=["onnx"], help="model file format")
     p.add_argument("--out", required=True, help="the .onnx file (metadata goes to FILE.json)")
+    p.add_argument(
+        "--force", action="store_true", help="replace an existing --out and its metadata"
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("reference", help="write a reference trajectory (NPZ or CSV) to deploy")
     p.add_argument("--system", required=True, help=system_help)
     p.add_argument("--out", required=True, help=".npz, or any other name for CSV")
+    p.add_argument("--force", action="store_true", help="replace an existing --out")
     p.add_argument("--bank", choices=SPLITS, default="test", help="take a bank reference")
     p.add_argument("--index", type=int, default=0, help="which reference of the bank")
     p.add_argument("--pattern", help=f"TurtleBot hand-made pattern instead: {patterns}")
@@ -1004,6 +1025,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sim2real", help="TurtleBot3 sim-to-real protocol on drawn real robots")
     p.add_argument("runs", nargs="+", help="turtlebot run directories (e.g. cac, c3m, ppo)")
     p.add_argument("--out", required=True, help="directory for sim2real.csv, .md and .png")
+    p.add_argument(
+        "--force", action="store_true", help="replace the tables and figure in a non-empty --out"
+    )
     p.add_argument("--draws", type=_positive_int, default=10, help="real-robot draws")
     p.add_argument("--pattern", default="sine", help=f"hand-made reference pattern: {patterns}")
     p.add_argument(
@@ -1017,6 +1041,7 @@ def build_parser() -> argparse.ArgumentParser:
         "runs", nargs="+", help="sweep directories (or any directories holding runs), pooled"
     )
     p.add_argument("--out", required=True, help="report directory")
+    p.add_argument("--force", action="store_true", help="replace the report in a non-empty --out")
     p.add_argument(
         "--complete",
         action="store_true",

@@ -131,13 +131,13 @@ def _results_dir(out: Path, force: bool, replaced: str) -> Iterator[None]:
     lock.release()
 
 
-def _new_files(paths: list[Path], force: bool) -> None:
-    """Refuse to replace any of ``paths`` (a command's output files) unless ``force``."""
+def _new_files(paths: list[Path], force: bool, flag: str = "--out") -> None:
+    """Refuse to replace any of ``paths`` (the output files ``flag`` names) unless ``force``."""
     for path in paths:
         if path.is_dir():
-            raise ValueError(f"--out {path} is a directory; give a file path")
+            raise ValueError(f"{flag} {path} is a directory; give a file path")
         if path.exists() and not force:
-            raise ValueError(f"{path} exists; choose another --out, or pass --force")
+            raise ValueError(f"{path} exists; choose another {flag}, or pass --force")
 
 
 def cmd_bench_sim(args: argparse.Namespace) -> int:
@@ -222,13 +222,8 @@ def cmd_certify(args: argparse.Namespace) -> int:
     if args.force and args.save_metric is None and args.out is None:
         raise ValueError("--force lets --save-metric or --out replace a file: give one of them")
     for flag, given in (("--save-metric", args.save_metric), ("--out", args.out)):
-        if given is None:
-            continue
-        target = Path(given)
-        if target.is_dir():
-            raise ValueError(f"{flag} {target} is a directory; give a file path")
-        if target.exists() and not args.force:
-            raise ValueError(f"{target} exists; choose another {flag}, or pass --force")
+        if given is not None:
+            _new_files([Path(given)], args.force, flag)
     policy = None if args.policy is None else load_feedback_policy(args.policy)
     # A policy names its system as the run does (module:Class for a user's own robot).
     policy_system = None if policy is None else system_name(policy.config.system)

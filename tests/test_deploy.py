@@ -15,7 +15,7 @@ pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
 
-def _run(tmp_path, system_name, algo="ppo", seed=0):
+def _run(tmp_path, system_name, algo="ppo", seed=0, bound_mean=False):
     run = tmp_path / f"{system_name}-{algo}"
     run.mkdir()
     config = preset_config(algo, system_name, "smoke")
@@ -26,7 +26,7 @@ def _run(tmp_path, system_name, algo="ppo", seed=0):
         net = C3MController(C3MNetConfig(system_name, (32,), 8), system)
         save_c3m(run / "policy.pt", net)
     else:
-        net = GaussianPolicy(PolicyConfig(system_name), system)
+        net = GaussianPolicy(PolicyConfig(system_name, bound_mean=bound_mean), system)
         with torch.no_grad():  # a policy far from δu = 0, so clipping and parity are exercised
             net.net[-1].weight.normal_(0, 1.0)
         save_policy(run / "policy.pt", net)
@@ -42,11 +42,19 @@ def _inputs(system, count, seed=0):
     return x, x_ref, u_ref, t
 
 
-@pytest.mark.parametrize(("name", "algo"), [("car", "ppo"), ("turtlebot", "cac"), ("pvtol", "c3m")])
-def test_onnx_graph_matches_the_torch_policy(tmp_path, capsys, name, algo):
+@pytest.mark.parametrize(
+    ("name", "algo", "bound_mean"),
+    [
+        ("car", "ppo", False),
+        ("turtlebot", "cac", False),
+        ("pvtol", "c3m", False),
+        ("quadrotor", "ppo", True),
+    ],
+)
+def test_onnx_graph_matches_the_torch_policy(tmp_path, capsys, name, algo, bound_mean):
     from cac.deploy import load
 
-    run, net, system = _run(tmp_path, name, algo)
+    run, net, system = _run(tmp_path, name, algo, bound_mean=bound_mean)
     out = tmp_path / f"{name}.onnx"
     assert main(["export", str(run), "--out", str(out), "--json"]) == 0
     meta = json.loads(capsys.readouterr().out)

@@ -32,7 +32,7 @@ class PPOAlgorithm(RolloutAlgorithm):
         super().__init__(config, system, generators)
         c = config.ppo
         self.policy: GaussianPolicy = GaussianPolicy(
-            PolicyConfig(config.system, c.actor_hidden, c.init_std), system
+            PolicyConfig(config.system, c.actor_hidden, c.init_std, c.bound_mean), system
         )
         self.ppo = PPO(self.policy, Critic(system, c.critic_hidden), c)
 

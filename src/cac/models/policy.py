@@ -78,6 +78,9 @@ class PolicyConfig:
     hidden: tuple[int, ...] = (64, 64)
     init_std: float = 0.3
     """Initial std of δu as a fraction of U's half-width."""
+    bound_mean: bool = False
+    """Squash the mean command u* + μ into U (see :meth:`GaussianPolicy.output`), so that the
+    deterministic controller never saturates and its gain K never vanishes at a bound."""
 
     def __post_init__(self) -> None:
         if not self.init_std > 0:
@@ -86,8 +89,16 @@ class PolicyConfig:
             raise ValueError(f"hidden must list positive layer sizes, got {self.hidden}")
 
 
+REFERENCE_LIMIT = 0.999
+"""|ũ*| is clamped to this before atanh in a bounded mean, for a u* on (or past) U's bound."""
+
+
 class GaussianPolicy(nn.Module):
-    """π(δu | x, x*, u*, t) = N(μ(·), diag σ²), μ: (64, 64) Tanh, log σ a free parameter."""
+    """π(δu | x, x*, u*, t) = N(μ(·), diag σ²), μ: (64, 64) Tanh, log σ a free parameter.
+
+    The samples are unbounded and the plant clips u* + δu to U (SPEC §5). With
+    ``bound_mean`` the mean is squashed into U; the samples around it stay unbounded.
+    """
 
     def __init__(self, config: PolicyConfig, system: ControlAffineSystem | None = None) -> None:
         super().__init__()
@@ -101,10 +112,38 @@ class GaussianPolicy(nn.Module):
         nn.init.orthogonal_(last.weight, gain=0.01)
         nn.init.zeros_(last.bias)
         self.log_std = nn.Parameter(torch.full((system.m,), math.log(config.init_std)))
+        u_ref_start = 3 * system.n  # ũ*'s place in the features [x̃, x̃*, ẽ, ũ*, t]
+        self._u_ref = slice(u_ref_start, u_ref_start + system.m)
+
+    def _squash_argument(self, features: Tensor, raw: Tensor) -> tuple[Tensor, Tensor]:
+        """(raw + atanh ũ*, ũ*) of a bounded mean, ũ* = (u* − c_U) / h_U from the features;
+        atanh takes ũ* clamped to ±``REFERENCE_LIMIT``."""
+        ref = features[..., self._u_ref]
+        return raw + torch.atanh(ref.clamp(-REFERENCE_LIMIT, REFERENCE_LIMIT)), ref
+
+    def output(self, features: Tensor, raw: Tensor) -> Tensor:
+        """δu of the network's output ``raw`` (..., m) at ``features`` (..., 3n + m + 1).
+
+        Unbounded: δu = h_U·raw. Bounded: u* + δu = c_U + h_U·tanh(raw + atanh ũ*), inside U
+        for every raw, and δu = 0 at raw = 0 (the policy still starts at the open-loop
+        reference) wherever |ũ*| < ``REFERENCE_LIMIT``; h_U, c_U: U's half-width and centre.
+        """
+        if not self.config.bound_mean:
+            return self.encoder.u_scale * raw
+        argument, ref = self._squash_argument(features, raw)
+        return self.encoder.u_scale * (torch.tanh(argument) - ref)
+
+    def output_slope(self, features: Tensor, raw: Tensor) -> Tensor:
+        """∂δu/∂raw, elementwise (the map is diagonal): (..., m)."""
+        if not self.config.bound_mean:
+            return self.encoder.u_scale.expand_as(raw)
+        argument, _ = self._squash_argument(features, raw)
+        return self.encoder.u_scale * (1 - torch.tanh(argument) ** 2)
 
     def mean(self, x: Tensor, x_ref: Tensor, u_ref: Tensor, t: Tensor) -> Tensor:
         """Deterministic δu = μ(x, x*, u*, t): (N, m)."""
-        return self.encoder.u_scale * self.net(self.encoder(x, x_ref, u_ref, t))
+        features = self.encoder(x, x_ref, u_ref, t)
+        return self.output(features, self.net(features))
 
     def std(self) -> Tensor:
         """σ of δu: (m,)."""

@@ -125,6 +125,11 @@ class LearnerStack:
         }
 
     def _check_shape(self, pair: tuple[GaussianPolicy, Critic], index: int) -> None:
+        if pair[0].config.bound_mean != self.pairs[0][0].config.bound_mean:
+            raise ValueError(
+                f"learner {index}'s policy bounds its mean and learner 0's does not, "
+                "or the other way round"
+            )
         for part, module in enumerate(pair):
             shapes = [(n, tuple(p.shape)) for n, p in module.named_parameters()]
             wanted = [(s.name, s.shape) for s in self.slots if s.part == part]
@@ -173,7 +178,7 @@ class LearnerStack:
     def mean(self, features: Tensor) -> Tensor:
         """μ: (S, B, m), the policies' mean δu."""
         policy = self.pairs[0][0]
-        return policy.encoder.u_scale * self._mlp(0, policy.net, features)
+        return policy.output(features, self._mlp(0, policy.net, features))
 
     def mean_and_gain(self, features: Tensor, d_features: Tensor) -> tuple[Tensor, Tensor]:
         """μ: (S, B, m) and its gain K = ∂μ/∂x: (S, B, m, n), from the features (S, B, d) and
@@ -195,9 +200,9 @@ class LearnerStack:
                 tangent = (1 - h * h).repeat_interleave(n, dim=1) * tangent
             else:
                 raise TypeError(f"no tangent rule for a {type(layer).__name__} layer")
-        scale = policy.encoder.u_scale
-        gain = (scale * tangent).reshape(S, B, n, -1).transpose(2, 3)
-        return scale * h, gain
+        slope = policy.output_slope(features, h).repeat_interleave(n, dim=1)
+        gain = (slope * tangent).reshape(S, B, n, -1).transpose(2, 3)
+        return policy.output(features, h), gain
 
     def frozen_mean(self) -> Callable[[Observation], Tensor]:
         """μ of observation fields (S, N, ·) → (S, N, m) with today's parameters, for a
@@ -218,7 +223,7 @@ class LearnerStack:
                     layers.append(layer)
 
         def mean(obs: Observation) -> Tensor:
-            h = policy.encoder(*obs)
+            features = h = policy.encoder(*obs)
             for layer in layers:
                 if not isinstance(layer, tuple):
                     h = layer(h)
@@ -226,7 +231,7 @@ class LearnerStack:
                     h = _linear(h, *layer)
                 else:
                     h = torch.baddbmm(layer[1], h, layer[0])
-            return policy.encoder.u_scale * h
+            return policy.output(features, h)
 
         return mean
 

@@ -9,7 +9,9 @@ saturates the plant applies a constant and no gain at all. For each finished run
 ``--runs`` root (``runs/SYSTEM/ALGO/seedS``), on 1 024 states the policy visits on the test
 bank (seed = the run's seed), true model:
 
-- the fraction of states where some input saturates (every method; each input's in the JSON);
+- the fraction of states where some input saturates (every method; each input's in the JSON),
+  and where some input u lies within 1% of U's half-width of a bound (a policy with
+  ``ppo.bound_mean`` never saturates, but can press on a bound with almost no gain);
 - with a run's own ``metric.pt`` (CAC), C_M ≺ 0 at the run's λ on the smooth loop and on the
   applied one (u clipped to U, K's rows zero for saturated inputs;
   :meth:`cac.certificates.ccm.ClosedLoop.applied`);
@@ -38,6 +40,13 @@ from cac.runtime import cached_cells
 
 TEST_STATES = 1024
 METHODS = ("cac", "ppo", "cac-fixed-metric")
+
+
+def near_bound(system: Any, u: torch.Tensor, margin: float = 0.01) -> torch.Tensor:
+    """(N, m) bool: u within ``margin`` of U's half-width of a bound, or beyond it."""
+    centre = (system.u_max + system.u_min).float() / 2
+    half = (system.u_max - system.u_min).float() / 2
+    return (u - centre).abs() >= (1 - margin) * half
 
 
 def run_cell(root: Path, system: str, algo: str, seed: int, fit_steps: int) -> dict[str, Any]:
@@ -74,6 +83,7 @@ def run_cell(root: Path, system: str, algo: str, seed: int, fit_steps: int) -> d
         "fit_steps": fit_steps,
         "saturated": float((clipped != u).any(-1).float().mean()),
         "saturated_per_input": (clipped != u).float().mean(0).tolist(),
+        "near_bound": float(near_bound(true, u).any(-1).float().mean()),
     }
 
     def certified(cmg: MetricGenerator) -> dict[str, float]:
@@ -118,9 +128,9 @@ def summarise(cells: dict[str, Any], keys: list[str]) -> list[str]:
 
     lines = [
         "| runs | system | method | seeds | test MAUC | states with a saturated input | "
-        "co-trained metric: C_M≺0 smooth / applied | fresh metric fitted to the applied loop: "
-        "C_M≺0 applied (seeds) |",
-        "|---|---|---|---:|---:|---:|---:|---:|",
+        "with an input within 1% of a bound | co-trained metric: C_M≺0 smooth / applied | "
+        "fresh metric fitted to the applied loop: C_M≺0 applied (seeds) |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for group, got in groups.items():
         root, system, algo = group.split("/")
@@ -129,6 +139,7 @@ def summarise(cells: dict[str, Any], keys: list[str]) -> list[str]:
             f"| {root} | {system} | {algo} | {len(got)} "
             f"| {spread([c['test_mauc'] for c in got], '.3f')} "
             f"| {spread([c['saturated'] for c in got])} "
+            f"| {spread([c['near_bound'] for c in got if 'near_bound' in c])} "
             f"| {figure(got, 'cotrained', 'smooth')} / {figure(got, 'cotrained', 'applied')} "
             f"| {figure(fitted, 'fit_applied', 'applied')} ({len(fitted)}) |"
         )

@@ -11,7 +11,7 @@ bank (seed = the run's seed), true model:
 
 - the fraction of states where some input saturates (every method; each input's in the JSON),
   and where some input u lies within 1% of U's half-width of a bound (a policy with
-  ``ppo.bound_mean`` never saturates, but can press on a bound with almost no gain);
+  ``ppo.bound_mean`` stays inside U, but can press on a bound with almost no gain);
 - with a run's own ``metric.pt`` (CAC), C_M ≺ 0 at the run's λ on the smooth loop and on the
   applied one (u clipped to U, K's rows zero for saturated inputs;
   :meth:`cac.certificates.ccm.ClosedLoop.applied`);

@@ -33,13 +33,14 @@ def _policy(system, bound_mean, seed=0):
     return policy
 
 
-def test_a_bounded_mean_is_the_tanh_of_the_shifted_output_and_stays_in_U():
-    system = make_system("quadrotor")
+@pytest.mark.parametrize("name", ["car", "quadrotor"])
+def test_a_bounded_mean_is_the_tanh_of_the_shifted_output_and_stays_in_U(name):
+    system = make_system(name)
     obs = _observations(system)
     centre, half = (system.u_max + system.u_min) / 2, (system.u_max - system.u_min) / 2
     bias = torch.tensor([40.0, -40.0, 0.7, -0.3])[: system.m]
     for bound in (False, True):
-        policy = GaussianPolicy(PolicyConfig("quadrotor", bound_mean=bound), system)
+        policy = GaussianPolicy(PolicyConfig(name, bound_mean=bound), system)
         with torch.no_grad():
             policy.net[-1].weight.zero_()
             policy.net[-1].bias.copy_(bias)
@@ -49,7 +50,9 @@ def test_a_bounded_mean_is_the_tanh_of_the_shifted_output_and_stays_in_U():
             continue
         ref = ((obs.u_ref - centre) / half).clamp(-0.999, 0.999)
         torch.testing.assert_close(u, centre + half * torch.tanh(bias + torch.atanh(ref)))
-        assert bool(((u >= system.u_min) & (u <= system.u_max)).all())
+        # Inside U up to the rounding of the sum u* + δu (float32).
+        slack = 1e-6 * (1 + system.u_max.abs())
+        assert bool(((u >= system.u_min - slack) & (u <= system.u_max + slack)).all())
         # An output of zero is the open-loop reference, as the unbounded policy starts.
         with torch.no_grad():
             policy.net[-1].bias.zero_()
@@ -74,8 +77,18 @@ def test_the_stack_gives_the_policys_mean_and_gain(bound_mean):
         return encoder(x[None], x_ref[None], u_ref[None], t[None])[0]
 
     d_features = vmap(jacrev(encode))(*obs).expand(2, -1, -1, -1)
+    mu, gain = stack.mean_and_gain(features, d_features)
+    # The penalty's gradient in θ flows through μ and K (and so through the squash's slope).
+    leaves = stack.leaves[: sum(slot.part == 0 for slot in stack.slots)]
+    grads = torch.autograd.grad((mu**2).sum() + (gain**2).sum(), leaves, allow_unused=True)
+    grads = torch.cat(
+        [
+            (torch.zeros_like(leaf) if g is None else g).reshape(2, -1)
+            for leaf, g in zip(leaves, grads, strict=True)
+        ],
+        dim=1,
+    )
     with torch.no_grad():
-        mu, gain = stack.mean_and_gain(features, d_features)
         collected = stack.frozen_mean()(stacked)
         trained = stack.mean(features)
     for s, (policy, _) in enumerate(pairs):
@@ -83,12 +96,21 @@ def test_the_stack_gives_the_policys_mean_and_gain(bound_mean):
         def mean_of(x, x_ref, u_ref, t, policy=policy):
             return policy.mean(x[None], x_ref[None], u_ref[None], t[None])[0]
 
-        with torch.no_grad():
-            expected = policy.mean(*obs)
-        expected_gain = vmap(jacrev(mean_of))(*obs).detach()
+        expected = policy.mean(*obs)
+        expected_gain = vmap(jacrev(mean_of))(*obs)
+        loss = (expected**2).sum() + (expected_gain**2).sum()
+        expected_grads = torch.autograd.grad(loss, list(policy.parameters()), allow_unused=True)
+        flat = torch.cat(
+            [
+                torch.zeros(p.numel()) if g is None else g.reshape(-1)
+                for p, g in zip(policy.parameters(), expected_grads, strict=True)
+            ]
+        )
         for got in (mu[s], collected[s], trained[s]):
-            torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
-        torch.testing.assert_close(gain[s], expected_gain, atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(got, expected.detach(), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(gain[s].detach(), expected_gain.detach(), atol=1e-5, rtol=1e-5)
+        # float32 sums of large terms: compared relative to the gradient's norm
+        assert float((grads[s] - flat).norm() / flat.norm()) < 1e-5
 
 
 def test_a_stack_refuses_policies_that_bound_their_mean_differently():
@@ -107,6 +129,15 @@ def test_the_option_reaches_the_policy_and_its_file(tmp_path):
     assert algorithm.policy.config.bound_mean
     save_policy(tmp_path / "policy.pt", algorithm.policy)
     assert load_policy(tmp_path / "policy.pt").config.bound_mean
-    # A policy saved before the option existed loads unbounded.
+    # A policy file and a run config written before the option existed: unbounded, and a
+    # run of today's default sees no change in them.
+    payload = torch.load(tmp_path / "policy.pt", weights_only=True)
+    del payload["config"]["bound_mean"]
+    torch.save(payload, tmp_path / "old.pt")
+    assert not load_policy(tmp_path / "old.pt").config.bound_mean
     del raw["ppo"]["bound_mean"]
     assert not from_dict(TrainConfig, raw).ppo.bound_mean
+    assert algorithm_class("ppo").config_changes(raw, config) == []
+    raw["ppo"]["bound_mean"] = True
+    assert algorithm_class("ppo").config_changes(raw, config) != []
+    assert algorithm_class("c3m").config_changes(raw, config) == []  # C3M has its own actor

@@ -38,6 +38,7 @@ def _inputs(system, count, seed=0):
     x = system.x_min + (system.x_max - system.x_min) * torch.rand(count, system.n, generator=g)
     x_ref = x + 0.2 * torch.randn(count, system.n, generator=g)
     u_ref = system.u_min + (system.u_max - system.u_min) * torch.rand(count, system.m, generator=g)
+    u_ref[0], u_ref[1] = system.u_min, system.u_max  # a reference on U's bounds, too
     t = torch.rand(count, 1, generator=g)
     return x, x_ref, u_ref, t
 

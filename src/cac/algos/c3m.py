@@ -28,6 +28,8 @@ class C3MAlgorithm(RolloutAlgorithm):
 
     fits_dynamics = True
     config_sections = ("ppo", "c3m", "cac.dynamics")
+    # The C3M controller has its own shape and exploration (c3m.hidden, c3m.explore_std).
+    config_unread = ("ppo.actor_hidden", "ppo.init_std", "ppo.bound_mean")
 
     def __init__(
         self, config: TrainConfig, system: ControlAffineSystem, generators: Generators

@@ -80,7 +80,8 @@ class PolicyConfig:
     """Initial std of δu as a fraction of U's half-width."""
     bound_mean: bool = False
     """Squash the mean command u* + μ into U (see :meth:`GaussianPolicy.output`), so that the
-    deterministic controller never saturates and its gain K never vanishes at a bound."""
+    deterministic controller stays inside U (up to rounding) and its gain K decays smoothly
+    towards a bound instead of dropping to zero past it."""
 
     def __post_init__(self) -> None:
         if not self.init_std > 0:
@@ -125,8 +126,11 @@ class GaussianPolicy(nn.Module):
         """δu of the network's output ``raw`` (..., m) at ``features`` (..., 3n + m + 1).
 
         Unbounded: δu = h_U·raw. Bounded: u* + δu = c_U + h_U·tanh(raw + atanh ũ*), inside U
-        for every raw, and δu = 0 at raw = 0 (the policy still starts at the open-loop
-        reference) wherever |ũ*| < ``REFERENCE_LIMIT``; h_U, c_U: U's half-width and centre.
+        for every raw up to rounding (in float32 the sum u* + δu can land one ulp past a bound,
+        which the plant's clip removes), and δu ≈ 0 at raw = 0 (the policy still starts at
+        the open-loop reference) wherever |ũ*| < ``REFERENCE_LIMIT``; h_U, c_U: U's
+        half-width and centre. The gain through the squash is h_U·sech²(·), exactly 0 where
+        tanh rounds to ±1 (|raw + atanh ũ*| ≳ 9).
         """
         if not self.config.bound_mean:
             return self.encoder.u_scale * raw

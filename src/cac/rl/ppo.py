@@ -61,8 +61,8 @@ class PPOConfig:
     init_std: float = 0.3
     """Initial policy std as a fraction of U's half-width."""
     bound_mean: bool = False
-    """Squash the policy's mean command into U (:class:`~cac.models.policy.PolicyConfig`); the
-    samples stay unbounded Gaussian and the plant still clips them (SPEC §5)."""
+    """Squash the policy's mean command into U (:meth:`cac.models.policy.GaussianPolicy.output`);
+    the samples stay unbounded Gaussian around it and the plant still clips them (SPEC §5)."""
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "rollout_steps", "minibatch_size", "epochs"):

@@ -51,6 +51,8 @@ class ObservationEncoder(nn.Module):
         # A Python flag, fixed at construction, keeps the graph static (tracing, export).
         self.has_wrapped = bool(system.wrapped_mask.any())
         self.features = 3 * system.n + system.m + 1
+        self.u_ref_columns = slice(3 * system.n, 3 * system.n + system.m)
+        """Where ũ* sits in the features (read by a bounded mean)."""
 
     def error(self, x: Tensor, x_ref: Tensor) -> Tensor:
         """e = x − x* with wrapped angles in (−π, π]."""
@@ -113,13 +115,11 @@ class GaussianPolicy(nn.Module):
         nn.init.orthogonal_(last.weight, gain=0.01)
         nn.init.zeros_(last.bias)
         self.log_std = nn.Parameter(torch.full((system.m,), math.log(config.init_std)))
-        u_ref_start = 3 * system.n  # ũ*'s place in the features [x̃, x̃*, ẽ, ũ*, t]
-        self._u_ref = slice(u_ref_start, u_ref_start + system.m)
 
     def _squash_argument(self, features: Tensor, raw: Tensor) -> tuple[Tensor, Tensor]:
         """(raw + atanh ũ*, ũ*) of a bounded mean, ũ* = (u* − c_U) / h_U from the features;
         atanh takes ũ* clamped to ±``REFERENCE_LIMIT``."""
-        ref = features[..., self._u_ref]
+        ref = features[..., self.encoder.u_ref_columns]
         return raw + torch.atanh(ref.clamp(-REFERENCE_LIMIT, REFERENCE_LIMIT)), ref
 
     def output(self, features: Tensor, raw: Tensor) -> Tensor:

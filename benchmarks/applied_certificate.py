@@ -26,7 +26,6 @@ interrupted run resumes); writes ``benchmarks/results/applied_certificate.{md,js
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -35,8 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from cac.io import write_text
-from cac.runtime import cached_cells
+from cac.runtime import cached_cells, publish, run_table_parser
 
 TEST_STATES = 1024
 METHODS = ("cac", "ppo", "cac-fixed-metric")
@@ -147,15 +145,15 @@ def summarise(cells: dict[str, Any], keys: list[str]) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--systems", default="car,pvtol,neurallander,quadrotor,turtlebot")
-    parser.add_argument("--algos", default=",".join(METHODS))
-    parser.add_argument("--seeds", type=int, default=10)
+    parser = run_table_parser(
+        __doc__,
+        methods=METHODS,
+        seeds=10,
+        runs="benchmarks/runs/contraction",
+        out="benchmarks/results/applied_certificate",
+    )
     parser.add_argument("--fit-steps", type=int, default=0)
     parser.add_argument("--fit-seeds", type=int, default=3)
-    parser.add_argument("--runs", default="benchmarks/runs/contraction")
-    parser.add_argument("--out", default="benchmarks/results/applied_certificate")
-    parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     out = Path(args.out)
@@ -202,11 +200,8 @@ def main(argv: list[str] | None = None) -> int:
         "U and no gain on a saturated input, as the plant runs it.",
         "",
         *summarise(data["cells"], keys),
-        "",
-        *(f"- {k}: {v}" for k, v in data.get("machine", {}).items()),
     ]
-    write_text(out.with_suffix(".md"), "\n".join(lines) + "\n")
-    print("\n".join(lines))
+    publish(out.with_suffix(".md"), lines, data.get("machine", {}))
     return 0
 
 

@@ -34,8 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from cac.io import write_text
-from cac.runtime import cached_cells
+from cac.runtime import cached_cells, publish
 
 EPISODES = 100
 WITHIN_MIN = 5
@@ -127,13 +126,13 @@ def main(argv: list[str] | None = None) -> int:
         "that level; MAUC: the study's test MAUC there. ρ: Spearman over the study's runs, "
         "methods pooled, of MAUC against the nominal plant's rate and against that level's rate "
         "(negative: faster contraction, lower error).",
-        "",
     ]
     for study, (name, mauc, method) in studies.items():
         runs = sorted(mauc)
         levels = sorted({level for run in runs for level in mauc[run]})
         nominal = {run: cells[f"{run}|{name}|1.0"]["rate_median"] for run in runs}
         lines += [
+            "",
             f"## {study} ({name} × level; {len(runs)} runs)",
             "",
             "| run | method | " + " | ".join(f"× {lv:g}: rate / MAUC" for lv in levels) + " |",
@@ -172,10 +171,7 @@ def main(argv: list[str] | None = None) -> int:
                 + " | ".join(f"{r:+.2f}" for r in within)
                 + " |"
             )
-        lines.append("")
-    lines += [f"- {k}: {v}" for k, v in data.get("machine", {}).items()]
-    write_text(out.with_suffix(".md"), "\n".join(lines) + "\n")
-    print("\n".join(lines))
+    publish(out.with_suffix(".md"), lines, data.get("machine", {}))
     return 0
 
 

@@ -17,7 +17,6 @@ Cells are cached in the JSON (an interrupted run resumes); writes
 
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 import sys
@@ -28,8 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from cac.io import write_text
-from cac.runtime import cached_cells
+from cac.runtime import cached_cells, publish, run_table_parser
 
 FIT_STATES = 8192
 TEST_STATES = 1024
@@ -125,14 +123,14 @@ def summarise(
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--systems", default="car,pvtol,neurallander,quadrotor,turtlebot")
-    parser.add_argument("--algos", default=",".join(METHODS))
-    parser.add_argument("--seeds", type=int, default=3)
+    parser = run_table_parser(
+        __doc__,
+        methods=METHODS,
+        seeds=3,
+        runs="benchmarks/runs/contraction",
+        out="benchmarks/results/fitted_certificate",
+    )
     parser.add_argument("--steps", type=int, default=1000)
-    parser.add_argument("--runs", default="benchmarks/runs/contraction")
-    parser.add_argument("--out", default="benchmarks/results/fitted_certificate")
-    parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     systems, algos = args.systems.split(","), args.algos.split(",")
@@ -162,11 +160,8 @@ def main(argv: list[str] | None = None) -> int:
         "further the same way, under its learned model.",
         "",
         *summarise(cells, systems, algos, args.seeds, args.steps),
-        "",
-        *(f"- {k}: {v}" for k, v in data.get("machine", {}).items()),
     ]
-    write_text(out.with_suffix(".md"), "\n".join(lines) + "\n")
-    print("\n".join(lines))
+    publish(out.with_suffix(".md"), lines, data.get("machine", {}))
     return 0
 
 

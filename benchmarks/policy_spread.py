@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cac.io import write_text
+from cac.runtime import machine_info, publish
 
 METHODS = ("cac", "ppo", "cac-fixed-metric")
 
@@ -64,8 +64,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"| {Path(root).name} | {args.system} | {algo} | {len(values)} | "
                 f"{np.median(values):.2f} ({np.min(values):.2f}–{np.max(values):.2f}) |"
             )
-    write_text(Path(args.out), "\n".join(lines) + "\n")
-    print("\n".join(lines))
+    publish(Path(args.out), lines, machine_info(" ".join(["python", *sys.argv])))
     return 0
 
 

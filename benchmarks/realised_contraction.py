@@ -17,7 +17,6 @@ Cells are cached in the JSON (an interrupted run resumes); writes
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -27,8 +26,7 @@ import numpy as np
 import torch
 
 from cac.eval.metrics import mean_ci95
-from cac.io import write_text
-from cac.runtime import cached_cells
+from cac.runtime import cached_cells, publish, run_table_parser
 
 EPISODES = 100
 METHODS = ("cac", "ppo", "cac-fixed-metric", "cac-no-entropy", "cac-identity-penalty")
@@ -108,13 +106,13 @@ def summarise(cells: dict[str, Any], systems: list[str], algos: list[str], seeds
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--systems", default="car,pvtol,neurallander,quadrotor,turtlebot")
-    parser.add_argument("--algos", default=",".join(METHODS))
-    parser.add_argument("--seeds", type=int, default=10)
-    parser.add_argument("--runs", default="benchmarks/runs/contraction")
-    parser.add_argument("--out", default="benchmarks/results/realised_contraction")
-    parser.add_argument("--report-only", action="store_true")
+    parser = run_table_parser(
+        __doc__,
+        methods=METHODS,
+        seeds=10,
+        runs="benchmarks/runs/contraction",
+        out="benchmarks/results/realised_contraction",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     systems, algos = args.systems.split(","), args.algos.split(",")
@@ -147,11 +145,8 @@ def main(argv: list[str] | None = None) -> int:
         "median over its episodes; mean ± 95% CI over seeds.",
         "",
         *summarise(cells, systems, algos, args.seeds),
-        "",
-        *(f"- {k}: {v}" for k, v in data.get("machine", {}).items()),
     ]
-    write_text(out.with_suffix(".md"), "\n".join(lines) + "\n")
-    print("\n".join(lines))
+    publish(out.with_suffix(".md"), lines, data.get("machine", {}))
     return 0
 
 

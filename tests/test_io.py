@@ -141,3 +141,26 @@ def test_cached_cells_compute_what_is_missing_or_stale_and_resume(tmp_path, caps
     assert calls == ["a", "b", "b", "c"]
     assert data["cells"] == {"a": {"value": 1}, "b": {"value": 3}, "c": {"value": 4}}
     assert "c {" in capsys.readouterr().out
+
+
+def test_report_helpers_write_lines_then_machine_and_share_the_run_arguments(tmp_path, capsys):
+    from cac.runtime import SYSTEMS, publish, run_table_parser, write_report
+
+    text = publish(tmp_path / "r.md", ["# T", "", "| a |"], {"cpu": "x", "torch": "2"})
+    assert text == "# T\n\n| a |\n\n- cpu: x\n- torch: 2\n"
+    assert (tmp_path / "r.md").read_text() == text
+    assert capsys.readouterr().out == text
+    # write_report's Markdown is the same text, its title made the first line.
+    assert write_report(tmp_path, "w", "T", ["| a |"], {"cpu": "x", "torch": "2"}, []) == text
+
+    parser = run_table_parser("First.\n\nRest.", methods=("cac", "ppo"), seeds=3, runs="R", out="O")
+    assert parser.description == "First."
+    args = parser.parse_args([])
+    assert (args.systems, args.algos, args.seeds, args.runs, args.out) == (
+        SYSTEMS,
+        "cac,ppo",
+        3,
+        "R",
+        "O",
+    )
+    assert not args.report_only and parser.parse_args(["--report-only"]).report_only

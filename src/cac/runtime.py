@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -62,8 +63,6 @@ def labelled_path(spec: str) -> tuple[str, Path]:
     """``LABEL=DIR`` as ``(LABEL, Path(DIR))``, an argparse ``type`` for benchmarks that compare
     named run folders. The last ``=`` splits, so a label may hold one (``β=0.5=runs/blend``);
     DIR must be an existing folder, which also catches a folder name with ``=`` in it."""
-    import argparse
-
     label, sep, folder = spec.rpartition("=")
     if not sep or not label or not folder:
         raise argparse.ArgumentTypeError(f"takes LABEL=DIR, got {spec!r}")
@@ -72,14 +71,50 @@ def labelled_path(spec: str) -> tuple[str, Path]:
     return label, Path(folder)
 
 
+SYSTEMS = "car,pvtol,neurallander,quadrotor,turtlebot"
+"""The five paper-and-TurtleBot systems, the default ``--systems`` of the run benchmarks."""
+
+
+def run_table_parser(
+    doc: str | None, *, methods: Iterable[str], seeds: int, runs: str, out: str
+) -> argparse.ArgumentParser:
+    """The arguments every benchmark that tabulates finished runs shares: ``--systems``,
+    ``--algos``, ``--seeds`` (seeds 0 … S − 1), ``--runs`` (a sweep's root, ``runs/SYSTEM/
+    ALGO/seedS`` under it), ``--out`` (the report's path without suffix) and
+    ``--report-only`` (tabulate the cells already cached, compute none). The description is
+    ``doc``'s first paragraph; a benchmark adds its own arguments to the parser returned."""
+    parser = argparse.ArgumentParser(description=(doc or "").split("\n\n")[0])
+    parser.add_argument("--systems", default=SYSTEMS)
+    parser.add_argument("--algos", default=",".join(methods))
+    parser.add_argument("--seeds", type=int, default=seeds)
+    parser.add_argument("--runs", default=runs)
+    parser.add_argument("--out", default=out)
+    parser.add_argument("--report-only", action="store_true")
+    return parser
+
+
+def markdown(lines: Iterable[str], machine: dict[str, Any]) -> str:
+    """A report's Markdown: ``lines``, a blank line, then the machine as ``- key: value``."""
+    return "\n".join([*lines, "", *(f"- {k}: {v}" for k, v in machine.items())]) + "\n"
+
+
+def publish(path: Path, lines: Iterable[str], machine: dict[str, Any]) -> str:
+    """Write :func:`markdown` of ``lines`` and ``machine`` to ``path``, print it, return it."""
+    from cac.io import write_text
+
+    text = markdown(lines, machine)
+    write_text(path, text)
+    print(text, end="")
+    return text
+
+
 def write_report(
     out: Path, stem: str, title: str, table: list[str], machine: dict, rows: list
 ) -> str:
     """Write ``stem``.md (title, Markdown table, machine) and ``stem``.json under ``out``."""
     from cac.io import write_json, write_text
 
-    text = f"# {title}\n\n" + "\n".join(table) + "\n\n"
-    text += "\n".join(f"- {k}: {v}" for k, v in machine.items()) + "\n"
+    text = markdown([f"# {title}", "", *table], machine)
     out.mkdir(parents=True, exist_ok=True)
     write_text(out / f"{stem}.md", text)
     write_json(out / f"{stem}.json", {"machine": machine, "results": rows})

@@ -164,3 +164,20 @@ def test_report_helpers_write_lines_then_machine_and_share_the_run_arguments(tmp
         "O",
     )
     assert not args.report_only and parser.parse_args(["--report-only"]).report_only
+
+
+def test_regenerating_a_report_keeps_its_hand_written_notes(tmp_path):
+    from cac.runtime import NOTES_MARKER, publish, write_markdown
+
+    path = tmp_path / "r.md"
+    publish(path, ["# T", "", "| 1 |"], {"command": "a"})
+    path.write_text(path.read_text() + f"\n{NOTES_MARKER}\n\n## Reading\n\nIt says 1.\n")
+    notes = f"{NOTES_MARKER}\n\n## Reading\n\nIt says 1.\n"
+    publish(path, ["# T", "", "| 2 |"], {"command": "b"})
+    assert path.read_text() == "# T\n\n| 2 |\n\n- command: b\n\n" + notes
+    # Regenerating twice changes nothing more; a file without the marker is replaced whole.
+    publish(path, ["# T", "", "| 2 |"], {"command": "b"})
+    assert path.read_text() == "# T\n\n| 2 |\n\n- command: b\n\n" + notes
+    bare = tmp_path / "bare.md"
+    bare.write_text("old text\n")
+    assert write_markdown(bare, "new\n") == "new\n" and bare.read_text() == "new\n"

@@ -98,12 +98,30 @@ def markdown(lines: Iterable[str], machine: dict[str, Any]) -> str:
     return "\n".join([*lines, "", *(f"- {k}: {v}" for k, v in machine.items())]) + "\n"
 
 
-def publish(path: Path, lines: Iterable[str], machine: dict[str, Any]) -> str:
-    """Write :func:`markdown` of ``lines`` and ``machine`` to ``path``, print it, return it."""
+NOTES_MARKER = "<!-- Written by hand from here on; regenerating the report above keeps it. -->"
+"""The line in a generated report after which its text is a person's (a reading of the
+table), which :func:`write_markdown` carries over when it writes the report again."""
+
+
+def write_markdown(path: Path, text: str) -> str:
+    """Write the generated report ``text`` to ``path``, keeping the hand-written notes of the
+    file already there: its lines from :data:`NOTES_MARKER` on. Returns what was written."""
     from cac.io import write_text
 
-    text = markdown(lines, machine)
+    if path.is_file():
+        old = path.read_text(encoding="utf-8").splitlines(keepends=True)
+        notes = [i for i, line in enumerate(old) if line.rstrip("\n") == NOTES_MARKER]
+        if notes:
+            text = text + "\n" + "".join(old[notes[0] :])
     write_text(path, text)
+    return text
+
+
+def publish(path: Path, lines: Iterable[str], machine: dict[str, Any]) -> str:
+    """Write :func:`markdown` of ``lines`` and ``machine`` to ``path`` (its notes kept,
+    :func:`write_markdown`), print the generated part and return it."""
+    text = markdown(lines, machine)
+    write_markdown(path, text)
     print(text, end="")
     return text
 
@@ -111,12 +129,13 @@ def publish(path: Path, lines: Iterable[str], machine: dict[str, Any]) -> str:
 def write_report(
     out: Path, stem: str, title: str, table: list[str], machine: dict, rows: list
 ) -> str:
-    """Write ``stem``.md (title, Markdown table, machine) and ``stem``.json under ``out``."""
-    from cac.io import write_json, write_text
+    """Write ``stem``.md (title, Markdown table, machine; its notes kept,
+    :func:`write_markdown`) and ``stem``.json under ``out``. Returns the generated Markdown."""
+    from cac.io import write_json
 
     text = markdown([f"# {title}", "", *table], machine)
     out.mkdir(parents=True, exist_ok=True)
-    write_text(out / f"{stem}.md", text)
+    write_markdown(out / f"{stem}.md", text)
     write_json(out / f"{stem}.json", {"machine": machine, "results": rows})
     return text
 

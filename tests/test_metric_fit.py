@@ -372,3 +372,36 @@ def test_realised_contraction_of_a_fast_expanding_loop_neither_overflows_nor_los
     assert float(expected) < -40
     got = torch.tensor(report["euclidean"]["rate_median"], dtype=torch.float64)
     torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-4)
+
+
+def test_fit_traces_its_fraction_by_quarters_and_the_report_says_when_still_rising():
+    """The trace holds the fraction after each quarter of the steps and ends at
+    ``fraction_after``; ``cac certify``'s text flags a fit that gained ≥ 1 point over its last
+    quarter."""
+    from cac.certificates.fit import still_rising
+    from cac.experiments.certify import format_report
+
+    system = Linear()
+
+    def fitted(steps):
+        config = MetricFitConfig(steps=steps, batch=256, lr=3e-3)
+        states, generator = _states(1024, 1), torch.Generator().manual_seed(2)
+        return fit_feedback_metric(
+            fresh_metric(system, 0), system, states, _gain, LAM, config, generator
+        )
+
+    fit = fitted(40)
+    assert [step for step, _ in fit.trace] == [10, 20, 30, 40]
+    assert fit.trace[-1][1] == fit.fraction_after and fit.trace == fitted(40).trace
+    assert [step for step, _ in fitted(1).trace] == [1]
+
+    assert still_rising([(500, 0.60), (1000, 0.62)])
+    assert not still_rising([(500, 0.60), (1000, 0.605)]) and not still_rising([(1000, 0.9)])
+    record = {"loop": "applied", "start": "fresh", "steps": 1000, "model": "true", "states": 8192}
+    record |= {"bank": "validation", "fraction_before": 0.0, "fraction_after": 0.62}
+    report = {"system": "linear", "lam": LAM, "controller": "policy mean", "conditions": ["C_M"]}
+    report |= {"driftless": False, "uniform": {}, "trajectory": {}}
+    rising = format_report({**report, "fit": {**record, "trace": [[750, 0.5], [1000, 0.62]]}})
+    assert "still rising: 50.0% at step 750, 62.0% at 1000" in rising
+    level = format_report({**report, "fit": {**record, "trace": [[750, 0.615], [1000, 0.62]]}})
+    assert "still rising" not in level

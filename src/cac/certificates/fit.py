@@ -18,7 +18,7 @@ report's ``W_span`` says how far the metric stretches over the states.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -58,10 +58,17 @@ class MetricFitConfig:
             raise ValueError(f"margin must be non-negative, got {self.margin}")
 
 
+STILL_RISING = 0.01
+"""A fit whose C_M ≺ 0 fraction grew by this much over its last quarter of steps is reported
+as still rising (:func:`still_rising`; ``cac certify`` then suggests more ``--fit-steps``)."""
+
+
 @dataclass(frozen=True)
 class MetricFit:
     """What the fit did: its steps and states, and on those states its loss and C_M ≺ 0
-    fraction before and after."""
+    fraction before and after; ``trace`` holds (step, fraction) after each quarter of the
+    steps, so a fit still gaining at its end (:func:`still_rising`) can be told from one that
+    has levelled off."""
 
     steps: int
     states: int
@@ -69,6 +76,13 @@ class MetricFit:
     loss_after: float
     fraction_before: float
     fraction_after: float
+    trace: tuple[tuple[int, float], ...] = ()
+
+
+def still_rising(trace: Sequence[Sequence[float]]) -> bool:
+    """Whether a fit's ``trace`` of (step, fraction) gained :data:`STILL_RISING` or more over
+    its last quarter of steps."""
+    return len(trace) >= 2 and trace[-1][1] - trace[-2][1] >= STILL_RISING
 
 
 def reshuffled_batches(size: int, batch: int, generator: torch.Generator) -> Iterator[Tensor]:
@@ -131,7 +145,9 @@ def fit_feedback_metric(
     loss_before, fraction_before = evaluate()
     optimiser = torch.optim.Adam(cmg.parameters(), lr=config.lr)
     batches = reshuffled_batches(size, min(config.batch, size), generator)
-    for _ in range(config.steps):
+    quarters = {config.steps * q // 4 for q in range(1, 4)} - {0, config.steps}
+    trace: list[tuple[int, float]] = []
+    for step in range(1, config.steps + 1):
         idx = next(batches)
         part = ClosedLoop(*(term[idx] for term in loop))
         loss, _ = feedback_metric_loss(cmg.W, part, x[idx], lam, config.margin, config.w_ub)
@@ -142,5 +158,10 @@ def fit_feedback_metric(
         total.backward()
         torch.nn.utils.clip_grad_norm_(cmg.parameters(), CMG_GRAD_CLIP)
         optimiser.step()
+        if step in quarters:
+            trace.append((step, evaluate()[1]))
     loss_after, fraction_after = evaluate()
-    return MetricFit(config.steps, size, loss_before, loss_after, fraction_before, fraction_after)
+    trace.append((config.steps, fraction_after))
+    return MetricFit(
+        config.steps, size, loss_before, loss_after, fraction_before, fraction_after, tuple(trace)
+    )

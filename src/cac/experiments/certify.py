@@ -15,7 +15,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from cac.certificates.fit import MetricFit, MetricFitConfig, fit_feedback_metric
+from cac.certificates.fit import MetricFit, MetricFitConfig, fit_feedback_metric, still_rising
 from cac.certificates.metric import MetricGenerator
 from cac.certificates.statistics import (
     condition_stats,
@@ -168,6 +168,12 @@ def format_report(report: dict[str, Any]) -> str:
             f"{fit['model']}, {fit['states']} visited {fit['bank']}-bank states): C_M≺0 there "
             f"{fit['fraction_before']:.1%} → {fit['fraction_after']:.1%}"
         )
+        trace = fit.get("trace", ())
+        if still_rising(trace):
+            lines.append(
+                f"  still rising: {trace[-2][1]:.1%} at step {trace[-2][0]}, "
+                f"{trace[-1][1]:.1%} at {trace[-1][0]}; more --fit-steps may certify more"
+            )
     if report["driftless"]:
         lines.append(
             "  (driftless, f ≡ 0: C_W1 = 2λ·B⊥ᵀWB⊥ ≻ 0 for every W, so Eq. 4 cannot hold and "

@@ -1,7 +1,7 @@
 """Can the loop the plant runs be certified at all on the NeuralLander? A true-model oracle's.
 
     python benchmarks/oracle_certificate.py [--steps 1000,4000] [--gains '25,10;4,4']
-        [--conditions nominal] [--report-only]
+        [--conditions 'nominal;U × 100'] [--report-only]
 
 Issue 12's certificate, asked of the loop the plant runs (u clipped to U, no gain on a
 saturated input), is not reached on the NeuralLander by any trained policy
@@ -11,15 +11,22 @@ F_a(x*))/m − k_p δp − k_d δv, whose smooth loop is exactly the linear δp�
 (contracting at every rate below the slowest pole, up to 2–10 /s for the gains of the grid),
 and which tracks at the task's floor (test MAUC 1.655 at k_p, k_d = 25, 10).
 
-For each gain of the grid, on the nominal task and with U's half-widths × 100 (the references
-kept, so the inputs no longer saturate), on the test bank: the MAUC (mean ± 95% CI clustered by
+For each gain of the grid, on the nominal task, with U's half-widths × 100 (the inputs no longer
+saturate), with X's velocity bounds × 2 (the clip to X, which the certificate leaves out and the
+realised rate counts, no longer holds the robot), and with both (the references kept), on the
+test bank: the MAUC (mean ± 95% CI clustered by
 reference), the share of the 1 024 visited states (seed 0) where some input saturates, and
 C_M ≺ 0 at the preset's λ = 0.5 on the smooth and on the applied loop for a fresh metric fitted
 under the true model to the oracle's *applied* loop (``--steps`` Adam steps on 8 192 visited
 validation-bank states, as ``cac certify --fit-loop applied`` and ``applied_certificate.py``
-fit the trained policies; each length a cell of its own). With U widened the two loops
-coincide and the fit must certify nearly everything: that row checks the fit. Cells are cached
-in the JSON (an interrupted run resumes); writes
+fit the trained policies; each length a cell of its own), the metric's W span (max λ_max(W) ÷
+min λ_min(W) over those states), and the contraction the loop realises over 100 whole
+test-bank episodes (``realised_contraction``: the simulator's step linearised along each, both
+clips included; median rate and the share of episodes at λ or faster, Euclidean and in the
+fitted metric). With U widened the two loops coincide and the fit must certify nearly
+everything: that row checks the fit. A pointwise fraction only bounds the realised rate: a
+metric that grows along the flow can show C_M ≺ 0 at a state without the loop contracting.
+Cells are cached in the JSON (an interrupted run resumes); writes
 ``benchmarks/results/oracle_certificate.{md,json}``.
 """
 
@@ -34,10 +41,15 @@ import torch
 from torch import Tensor
 
 from cac.certificates.fit import MetricFitConfig, fresh_metric
-from cac.certificates.statistics import condition_stats
+from cac.certificates.statistics import condition_stats, realised_contraction
 from cac.eval.banks import make_bank
 from cac.eval.metrics import clustered_mean_ci95
-from cac.experiments.certify import FIT_STATES, fit_to_controller, trajectory_states
+from cac.experiments.certify import (
+    FIT_STATES,
+    episode_trajectories,
+    fit_to_controller,
+    trajectory_states,
+)
 from cac.runtime import cached_cells, publish
 from cac.sim.tracking import Observation
 from cac.systems.neural_lander import NeuralLander
@@ -46,8 +58,12 @@ from tracking_floor import GAINS, Oracle, relaxed, scores
 LAM = 0.5
 """The NeuralLander's contraction rate in every preset (``cac.ccm.lam``)."""
 TEST_STATES = 1024
-CONDITIONS = (("nominal", 1.0), ("U × 100", 100.0))
-"""(label, factor on U's half-widths about its centre)."""
+EPISODES = 100
+"""Whole test-bank episodes, one per reference, whose realised contraction is measured."""
+CONDITIONS = (("nominal", 1.0, 1.0), ("U × 100", 100.0, 1.0), ("X × 2", 1.0, 2.0))
+CONDITIONS += (("U × 100, X × 2", 100.0, 2.0),)
+"""(label, factor on U's half-widths, factor on X's off the positions: ``tracking_floor.py``'s
+conditions; X × 2 clips the velocities to [−2, 2] m/s instead of [−1, 1])."""
 
 
 class OracleFeedback:
@@ -64,9 +80,11 @@ class OracleFeedback:
         return self
 
 
-def cell(label: str, u_factor: float, kp: float, kd: float, steps: int) -> dict[str, Any]:
+def cell(
+    label: str, u_factor: float, x_factor: float, kp: float, kd: float, steps: int
+) -> dict[str, Any]:
     """One oracle's figures (see the module docstring)."""
-    system = cast(NeuralLander, relaxed("neurallander", u_factor, 1.0))
+    system = cast(NeuralLander, relaxed("neurallander", u_factor, x_factor))
     oracle = Oracle(system, kp, kd)
     feedback = OracleFeedback(oracle)
     test = make_bank(system, "test")
@@ -84,6 +102,10 @@ def cell(label: str, u_factor: float, kp: float, kd: float, steps: int) -> dict[
         0,
     )
     stats = condition_stats(system, cmg, states, feedback.mean, LAM)
+    trajectory, taken = episode_trajectories(system, feedback, EPISODES)  # type: ignore[arg-type]
+    realised = realised_contraction(
+        system, cmg, trajectory, taken, feedback.mean, system.spec.dt, LAM
+    )
     return {
         "condition": label,
         "gains": [kp, kd],
@@ -93,6 +115,8 @@ def cell(label: str, u_factor: float, kp: float, kd: float, steps: int) -> dict[
         "fit_fraction_after": fit.fraction_after,
         "smooth": stats["C_M_negative_fraction"],
         "applied": stats["C_M_applied_negative_fraction"],
+        "W_span": stats["W_span"],
+        "realised": realised,
     }
 
 
@@ -100,16 +124,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--steps", default="1000", help="fit lengths, comma-separated")
     parser.add_argument("--gains", default=";".join(f"{kp:g},{kd:g}" for kp, kd in GAINS))
-    parser.add_argument("--conditions", default=",".join(label for label, _ in CONDITIONS))
+    parser.add_argument("--conditions", default=";".join(c[0] for c in CONDITIONS))
     parser.add_argument("--out", default="benchmarks/results/oracle_certificate")
     parser.add_argument("--report-only", action="store_true")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     out = Path(args.out)
-    factor = dict(CONDITIONS)
+    factors = {label: (u, x) for label, u, x in CONDITIONS}
     asked = [
         f"{label}|{gains}|{steps}"
-        for label in args.conditions.split(",")
+        for label in args.conditions.split(";")
         for gains in args.gains.split(";")
         for steps in args.steps.split(",")
     ]
@@ -118,16 +142,28 @@ def main(argv: list[str] | None = None) -> int:
     def compute(key: str) -> dict[str, Any]:
         label, gains, steps = key.split("|")
         kp, kd = (float(g) for g in gains.split(","))
-        return {**cell(label, factor[label], kp, kd, int(steps)), "command": command}
+        return {**cell(label, *factors[label], kp, kd, int(steps)), "command": command}
 
     data = cached_cells(
-        out.with_suffix(".json"), [] if args.report_only else asked, compute, command
+        out.with_suffix(".json"),
+        [] if args.report_only else asked,
+        compute,
+        command,
+        stale=lambda c: "realised" not in c,
     )
+    order = {label: i for i, (label, _, _) in enumerate(CONDITIONS)}
     cells = sorted(
         data["cells"].values(),
-        key=lambda c: (c["condition"] != "nominal", c["gains"], c["steps"]),
+        key=lambda c: (order[c["condition"]], c["gains"], c["steps"]),
     )
     commands = sorted({c["command"] for c in cells})
+
+    def rate(c: dict[str, Any], name: str) -> str:
+        if "realised" not in c:  # a cell of an earlier version, to be computed again
+            return "–"
+        r = c["realised"][name]
+        return f"{r['rate_median']:+.2f} ({r['fraction_at_lam']:.0%} at λ)"
+
     lines = [
         "# Issue 12: can the NeuralLander's applied loop be certified? A true-model oracle's",
         "",
@@ -138,15 +174,18 @@ def main(argv: list[str] | None = None) -> int:
         f"on {TEST_STATES} states the oracle visits on the test bank.",
         "",
         "| U | k_p, k_d | test MAUC | states with a saturated input | fit steps "
-        "| C_M ≺ 0, fit states | C_M ≺ 0 smooth / applied (test) |",
-        "|---|---|---:|---:|---:|---:|---:|",
+        "| C_M ≺ 0, fit states | C_M ≺ 0 smooth / applied (test) | W span "
+        "| realised rate, Euclidean / in the metric (1/s) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for c in cells:
         mean, ci = c["test_mauc"]
         lines.append(
             f"| {c['condition']} | {c['gains'][0]:g}, {c['gains'][1]:g} "
             f"| {mean:.3f} ± {ci:.3f} | {c['saturated']:.0%} | {c['steps']} "
-            f"| {c['fit_fraction_after']:.0%} | {c['smooth']:.0%} / {c['applied']:.0%} |"
+            f"| {c['fit_fraction_after']:.0%} | {c['smooth']:.0%} / {c['applied']:.0%} "
+            f"| {c.get('W_span', float('nan')):.0f} "
+            f"| {rate(c, 'euclidean')} / {rate(c, 'metric')} |"
         )
     publish(out.with_suffix(".md"), lines, data.get("machine", {}))
     return 0

@@ -53,17 +53,13 @@ from cac.experiments.certify import (
 from cac.runtime import cached_cells, publish
 from cac.sim.tracking import Observation
 from cac.systems.neural_lander import NeuralLander
-from tracking_floor import GAINS, Oracle, relaxed, scores
+from tracking_floor import CONDITIONS, GAINS, Oracle, relaxed, scores
 
 LAM = 0.5
 """The NeuralLander's contraction rate in every preset (``cac.ccm.lam``)."""
 TEST_STATES = 1024
 EPISODES = 100
 """Whole test-bank episodes, one per reference, whose realised contraction is measured."""
-CONDITIONS = (("nominal", 1.0, 1.0), ("U × 100", 100.0, 1.0), ("X × 2", 1.0, 2.0))
-CONDITIONS += (("U × 100, X × 2", 100.0, 2.0),)
-"""(label, factor on U's half-widths, factor on X's off the positions: ``tracking_floor.py``'s
-conditions; X × 2 clips the velocities to [−2, 2] m/s instead of [−1, 1])."""
 
 
 class OracleFeedback:
@@ -77,6 +73,7 @@ class OracleFeedback:
         return self.oracle(Observation(x, x_ref, u_ref, t))
 
     def eval(self) -> OracleFeedback:
+        """Nothing to switch (the evaluation controller calls it on a policy)."""
         return self
 
 
@@ -131,8 +128,11 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     out = Path(args.out)
     factors = {label: (u, x) for label, u, x in CONDITIONS}
+    unknown = set(args.conditions.split(";")) - set(factors)
+    if unknown:
+        parser.error(f"--conditions: unknown {sorted(unknown)}; known: {sorted(factors)}")
     asked = [
-        f"{label}|{gains}|{steps}"
+        f"{label}|{','.join(f'{float(g):g}' for g in gains.split(','))}|{int(steps)}"
         for label in args.conditions.split(";")
         for gains in args.gains.split(";")
         for steps in args.steps.split(",")
@@ -145,11 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         return {**cell(label, *factors[label], kp, kd, int(steps)), "command": command}
 
     data = cached_cells(
-        out.with_suffix(".json"),
-        [] if args.report_only else asked,
-        compute,
-        command,
-        stale=lambda c: "realised" not in c,
+        out.with_suffix(".json"), [] if args.report_only else asked, compute, command
     )
     order = {label: i for i, (label, _, _) in enumerate(CONDITIONS)}
     cells = sorted(
@@ -159,8 +155,6 @@ def main(argv: list[str] | None = None) -> int:
     commands = sorted({c["command"] for c in cells})
 
     def rate(c: dict[str, Any], name: str) -> str:
-        if "realised" not in c:  # a cell of an earlier version, to be computed again
-            return "–"
         r = c["realised"][name]
         return f"{r['rate_median']:+.2f} ({r['fraction_at_lam']:.0%} at λ)"
 
@@ -173,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
         f"oracle's applied loop under the true model for the steps given; C_M ≺ 0 at λ = {LAM} "
         f"on {TEST_STATES} states the oracle visits on the test bank.",
         "",
-        "| U | k_p, k_d | test MAUC | states with a saturated input | fit steps "
+        "| condition | k_p, k_d | test MAUC | states with a saturated input | fit steps "
         "| C_M ≺ 0, fit states | C_M ≺ 0 smooth / applied (test) | W span "
         "| realised rate, Euclidean / in the metric (1/s) |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|",
@@ -184,8 +178,7 @@ def main(argv: list[str] | None = None) -> int:
             f"| {c['condition']} | {c['gains'][0]:g}, {c['gains'][1]:g} "
             f"| {mean:.3f} ± {ci:.3f} | {c['saturated']:.0%} | {c['steps']} "
             f"| {c['fit_fraction_after']:.0%} | {c['smooth']:.0%} / {c['applied']:.0%} "
-            f"| {c.get('W_span', float('nan')):.0f} "
-            f"| {rate(c, 'euclidean')} / {rate(c, 'metric')} |"
+            f"| {c['W_span']:.0f} | {rate(c, 'euclidean')} / {rate(c, 'metric')} |"
         )
     publish(out.with_suffix(".md"), lines, data.get("machine", {}))
     return 0

@@ -181,3 +181,17 @@ def test_regenerating_a_report_keeps_its_hand_written_notes(tmp_path):
     bare = tmp_path / "bare.md"
     bare.write_text("old text\n")
     assert write_markdown(bare, "new\n") == "new\n" and bare.read_text() == "new\n"
+    with pytest.raises(ValueError, match="notes marker"):
+        write_markdown(bare, f"table\n{NOTES_MARKER}\n")
+
+
+def test_write_report_keeps_notes_from_the_first_marker_even_with_spaces(tmp_path):
+    from cac.runtime import NOTES_MARKER, write_report
+
+    write_report(tmp_path, "r", "T", ["| 1 |"], {"command": "a"}, [])
+    path = tmp_path / "r.md"
+    notes = f"  {NOTES_MARKER} \n\nIt says 1.\n{NOTES_MARKER}\nMore.\n"
+    path.write_text(path.read_text() + "\n" + notes)
+    text = write_report(tmp_path, "r", "T", ["| 2 |"], {"command": "b"}, [])
+    assert text == "# T\n\n| 2 |\n\n- command: b\n"
+    assert path.read_text() == text + "\n" + notes

@@ -384,7 +384,7 @@ def test_fit_traces_its_fraction_by_quarters_and_the_report_says_when_still_risi
     system = Linear()
 
     def fitted(steps):
-        config = MetricFitConfig(steps=steps, batch=256, lr=3e-3)
+        config = MetricFitConfig(steps=steps, batch=256, lr=1e-3)
         states, generator = _states(1024, 1), torch.Generator().manual_seed(2)
         return fit_feedback_metric(
             fresh_metric(system, 0), system, states, _gain, LAM, config, generator
@@ -393,6 +393,10 @@ def test_fit_traces_its_fraction_by_quarters_and_the_report_says_when_still_risi
     fit = fitted(40)
     assert [step for step, _ in fit.trace] == [10, 20, 30, 40]
     assert fit.trace[-1][1] == fit.fraction_after and fit.trace == fitted(40).trace
+    # The evaluations between steps leave the fit alone: 30 steps (evaluated at 7, 15, 22) end
+    # where the trace of 40 (evaluated at 10, 20) stands at its third quarter, a fraction
+    # strictly between 0 and 1 here.
+    assert 0 < fit.trace[2][1] < 1 and fitted(30).fraction_after == fit.trace[2][1]
     assert [step for step, _ in fitted(1).trace] == [1]
 
     assert still_rising([(500, 0.60), (1000, 0.62)])

@@ -105,12 +105,15 @@ table), which :func:`write_markdown` carries over when it writes the report agai
 
 def write_markdown(path: Path, text: str) -> str:
     """Write the generated report ``text`` to ``path``, keeping the hand-written notes of the
-    file already there: its lines from :data:`NOTES_MARKER` on. Returns what was written."""
+    file already there: its lines from the first :data:`NOTES_MARKER` on (the marker's line
+    may carry spaces around it). Returns what was written."""
     from cac.io import write_text
 
+    if NOTES_MARKER in text:
+        raise ValueError(f"a generated report may not contain the notes marker {NOTES_MARKER!r}")
     if path.is_file():
         old = path.read_text(encoding="utf-8").splitlines(keepends=True)
-        notes = [i for i, line in enumerate(old) if line.rstrip("\n") == NOTES_MARKER]
+        notes = [i for i, line in enumerate(old) if line.strip() == NOTES_MARKER]
         if notes:
             text = text + "\n" + "".join(old[notes[0] :])
     write_text(path, text)

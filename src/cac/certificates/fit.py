@@ -67,8 +67,8 @@ as still rising (:func:`still_rising`; ``cac certify`` then suggests more ``--fi
 class MetricFit:
     """What the fit did: its steps and states, and on those states its loss and C_M ≺ 0
     fraction before and after; ``trace`` holds (step, fraction) after each quarter of the
-    steps, so a fit still gaining at its end (:func:`still_rising`) can be told from one that
-    has levelled off."""
+    steps (fewer than 4 steps: after each step), so a fit still gaining at its end
+    (:func:`still_rising`) can be told from one that has levelled off."""
 
     steps: int
     states: int
@@ -76,7 +76,7 @@ class MetricFit:
     loss_after: float
     fraction_before: float
     fraction_after: float
-    trace: tuple[tuple[int, float], ...] = ()
+    trace: tuple[tuple[int, float], ...]
 
 
 def still_rising(trace: Sequence[Sequence[float]]) -> bool:

@@ -35,7 +35,7 @@ from cac.experiments.report import interquartile_mean
 from cac.experiments.sweep import Job, check_existing, finished_record, plan, run_sweep
 from cac.io import write_json
 from cac.rundir import RunPaths
-from cac.runtime import machine_info, write_report
+from cac.runtime import SYSTEMS, machine_info, write_report
 
 METHODS = ("cac", "ppo", "cac-fixed-metric", "cac-no-entropy", "cac-identity-penalty")
 STATES = 1024
@@ -175,7 +175,7 @@ def table(rows: list[dict[str, Any]]) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--systems", default="car,pvtol,neurallander,quadrotor,turtlebot")
+    parser.add_argument("--systems", default=SYSTEMS)
     parser.add_argument("--methods", default=",".join(METHODS))
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--workers", type=int, default=2)

@@ -26,7 +26,7 @@ import pandas as pd
 
 from cac.eval.metrics import mean_ci95
 from cac.experiments.published import TABLE1
-from cac.runtime import machine_info, write_report
+from cac.runtime import SYSTEMS, machine_info, write_report
 
 
 def run_job(system: str, algo: str, seed: int, runs: Path) -> dict[str, object]:
@@ -62,7 +62,7 @@ def time_to(run_dir: Path, target: float) -> float | None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--systems", default="car,pvtol,neurallander,quadrotor,turtlebot")
+    parser.add_argument("--systems", default=SYSTEMS)
     parser.add_argument("--algos", default="cac,ppo")
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--workers", type=int, default=2)

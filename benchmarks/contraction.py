@@ -30,12 +30,14 @@ from typing import Any
 
 import numpy as np
 
+from cac.algos.presets import parse_overrides
 from cac.eval.metrics import mean_ci95
 from cac.experiments.report import interquartile_mean
 from cac.experiments.sweep import Job, check_existing, finished_record, plan, run_sweep
 from cac.io import write_json
 from cac.rundir import RunPaths
 from cac.runtime import SYSTEMS, machine_info, write_report
+from cac.systems import make_system
 
 METHODS = ("cac", "ppo", "cac-fixed-metric", "cac-no-entropy", "cac-identity-penalty")
 STATES = 1024
@@ -51,14 +53,20 @@ def applies(system: str, method: str) -> bool:
     return preset_config("cac", system, "quick", 0).cac.actor_certificate > 0
 
 
-def jobs_of(systems: list[str], methods: list[str], seeds: int, root: Path) -> list[Job]:
+def jobs_of(
+    systems: list[str],
+    methods: list[str],
+    seeds: int,
+    root: Path,
+    overrides: dict[str, Any] | None = None,
+) -> list[Job]:
     """Every job of the table: each system with the methods that apply to it."""
     return [
         job
         for system in systems
         for method in methods
         if applies(system, method)
-        for job in plan([system], [method], range(seeds), "quick", root)
+        for job in plan([system], [method], range(seeds), "quick", root, overrides)
     ]
 
 
@@ -80,7 +88,9 @@ def certificate(job: Job, root: Path) -> dict[str, Any] | None:
             )
         },
     }
-    cache = root / "certificates" / job.system / job.method / f"seed{job.seed}.json"
+    # The registry name, not a module:Class (the sweep's run directories use it too).
+    name = make_system(job.system).name
+    cache = root / "certificates" / name / job.method / f"seed{job.seed}.json"
     if cache.is_file():
         cached = json.loads(cache.read_text())
         if cached.get("run_fingerprint") == fingerprint:
@@ -89,7 +99,6 @@ def certificate(job: Job, root: Path) -> dict[str, Any] | None:
     from cac.certificates.metric import load_metric
     from cac.experiments.certify import certify
     from cac.models.policy import load_policy
-    from cac.systems import make_system
 
     learned = load_dynamics(run.dynamics)
     report = certify(
@@ -186,12 +195,20 @@ def main(argv: list[str] | None = None) -> int:
         help="seeds trained in one process (default: as `cac sweep` chooses); fewer finish "
         "sooner, so less is lost when a session ends",
     )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a dotted override of every job's quick preset, as `cac sweep --set` takes",
+    )
     parser.add_argument("--out", default="benchmarks/runs/contraction")
     parser.add_argument("--results", default="benchmarks/results")
     parser.add_argument("--report-only", action="store_true", help="tabulate finished runs only")
     args = parser.parse_args(argv)
     root = Path(args.out)
-    jobs = jobs_of(args.systems.split(","), args.methods.split(","), args.seeds, root)
+    overrides = parse_overrides(args.set)
+    jobs = jobs_of(args.systems.split(","), args.methods.split(","), args.seeds, root, overrides)
     if args.report_only:
         check_existing(jobs)  # never tabulate a run of another config than the one asked for
         results = [finished_record(j) for j in jobs]

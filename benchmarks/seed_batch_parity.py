@@ -19,8 +19,7 @@ from pathlib import Path
 import pandas as pd
 
 from cac.algos.loop import train_seeds
-from cac.algos.presets import preset_config
-from cac.cli import _parse_overrides as parse_overrides
+from cac.algos.presets import parse_overrides, preset_config
 from cac.runtime import machine_info, write_report
 
 

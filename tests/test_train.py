@@ -9,7 +9,7 @@ import torch
 
 from cac.algos.config import TrainConfig, from_dict, replace, to_dict
 from cac.algos.loop import Trainer, load_checkpoint
-from cac.algos.presets import preset_config
+from cac.algos.presets import parse_overrides, preset_config
 from cac.certificates.ccm import closed_loop
 from cac.cli import main
 from cac.rl.ppo import flatten
@@ -111,6 +111,20 @@ def test_config_validation_names_the_field():
     with pytest.raises(ValueError, match="unknown system"):
         TrainConfig(system="boat")
     assert from_dict(TrainConfig, to_dict(base)) == base
+
+
+def test_set_arguments_parse_json_values_and_refuse_malformed_pairs():
+    pairs = ["total_steps=3000", "ppo.actor_hidden=[32, 32]", "cac.reward_form=distance"]
+    assert parse_overrides([*pairs, "ppo.bound_mean=true"]) == {
+        "total_steps": 3000,
+        "ppo.actor_hidden": [32, 32],
+        "cac.reward_form": "distance",
+        "ppo.bound_mean": True,
+    }
+    with pytest.raises(ValueError, match="--set takes key=value, got 'total_steps'"):
+        parse_overrides(["total_steps"])
+    with pytest.raises(ValueError, match="seed is chosen with --seed"):
+        parse_overrides(["seed=3"])
 
 
 def test_a_partial_section_keeps_its_parent_fields_defaults():

@@ -336,31 +336,15 @@ def _recorded_lam(metric: str | None, policy: str | None) -> float:
     return 0.5
 
 
-def _parse_overrides(pairs: Sequence[str]) -> dict[str, object]:
-    from cac.algos.presets import check_overrides
-
-    overrides: dict[str, object] = {}
-    for pair in pairs:
-        key, sep, raw = pair.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--set takes key=value, got {pair!r}")
-        try:
-            overrides[key] = json.loads(raw)
-        except json.JSONDecodeError:
-            overrides[key] = raw
-    check_overrides(overrides)
-    return overrides
-
-
 def cmd_train(args: argparse.Namespace) -> int:
     from cac.algos.loop import train
-    from cac.algos.presets import check_read, preset_config
+    from cac.algos.presets import check_read, parse_overrides, preset_config
 
     if args.seeds is not None:
         if args.seed is not None:
             raise ValueError("give --seed or --seeds, not both")
         return _train_seeds(args)
-    overrides = _parse_overrides(args.set)
+    overrides = parse_overrides(args.set)
     config = preset_config(args.algo, args.system, args.preset, args.seed or 0, **overrides)
     check_read([args.algo], [args.system], args.preset, overrides)
     summary = train(
@@ -386,9 +370,9 @@ def cmd_train(args: argparse.Namespace) -> int:
 def _train_seeds(args: argparse.Namespace) -> int:
     """``cac train --seeds A-B``: one process, one run directory ``OUT/seedS`` per seed."""
     from cac.algos.loop import train_seeds
-    from cac.algos.presets import check_read, preset_config
+    from cac.algos.presets import check_read, parse_overrides, preset_config
 
-    overrides = _parse_overrides(args.set)
+    overrides = parse_overrides(args.set)
     configs = [
         preset_config(args.algo, args.system, args.preset, s, **overrides) for s in args.seeds
     ]
@@ -434,9 +418,9 @@ def _seed_list(text: str) -> list[int]:
 
 def cmd_config(args: argparse.Namespace) -> int:
     from cac.algos.config import describe_config, to_dict
-    from cac.algos.presets import check_read, preset_config
+    from cac.algos.presets import check_read, parse_overrides, preset_config
 
-    overrides = _parse_overrides(args.set)
+    overrides = parse_overrides(args.set)
     config = preset_config(args.algo, args.system, args.preset, args.seed or 0, **overrides)
     check_read([args.algo], [args.system], args.preset, overrides)
     fields = describe_config(config)
@@ -500,10 +484,10 @@ def _print_written(out: Path) -> None:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from cac.algos.presets import check_read
+    from cac.algos.presets import check_read, parse_overrides
     from cac.experiments.sweep import plan, run_sweep
 
-    systems, algos, overrides = _names(args.systems), _names(args.algos), _parse_overrides(args.set)
+    systems, algos, overrides = _names(args.systems), _names(args.algos), parse_overrides(args.set)
     jobs = plan(systems, algos, range(args.seeds), args.preset, args.out, overrides)
     check_read(algos, systems, args.preset, overrides)
     results = run_sweep(

@@ -40,6 +40,7 @@ the Car's: 2M steps in ``quick``, 15M in ``paper``.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from typing import Any
 
@@ -179,3 +180,20 @@ def check_overrides(overrides: dict[str, Any]) -> None:
     named = [key for key in NAMED if key in overrides]
     if named:
         raise ValueError(f"{named[0]} is chosen with --{named[0]}, not with --set {named[0]}=…")
+
+
+def parse_overrides(pairs: Sequence[str]) -> dict[str, Any]:
+    """Dotted overrides from ``--set KEY=VALUE`` arguments: a VALUE that parses as JSON is that
+    value (``3``, ``true``, ``[64, 64]``), any other is the string; checked as
+    :func:`check_overrides` does."""
+    overrides: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set takes key=value, got {pair!r}")
+        try:
+            overrides[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            overrides[key] = raw
+    check_overrides(overrides)
+    return overrides

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from cac.experiments.sweep import job_dir
 from cac.runtime import cached_cells, publish, run_table_parser
 
 TEST_STATES = 1024
@@ -63,7 +64,7 @@ def run_cell(root: Path, system: str, algo: str, seed: int, fit_steps: int) -> d
     from cac.sim.step_rule import clip_control
     from cac.systems import make_system
 
-    run = RunPaths.of(root / "runs" / system / algo / f"seed{seed}")
+    run = RunPaths.of(job_dir(root, system, algo, seed))
     config = from_dict(TrainConfig, json.loads(run.config.read_text()))
     lam = config.cac.ccm.lam
     true = make_system(system)
@@ -171,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def finished(key: str) -> bool:
         name, system, algo, seed = key.split("/")
-        return (roots[name] / "runs" / system / algo / f"seed{seed}" / "summary.json").is_file()
+        return (job_dir(roots[name], system, algo, seed) / "summary.json").is_file()
 
     command = " ".join(["python", *sys.argv])
 

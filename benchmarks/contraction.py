@@ -37,7 +37,7 @@ from cac.experiments.sweep import Job, check_existing, finished_record, plan, ru
 from cac.io import write_json
 from cac.rundir import RunPaths
 from cac.runtime import SYSTEMS, machine_info, write_report
-from cac.systems import make_system
+from cac.systems import make_system, system_name
 
 METHODS = ("cac", "ppo", "cac-fixed-metric", "cac-no-entropy", "cac-identity-penalty")
 STATES = 1024
@@ -89,8 +89,7 @@ def certificate(job: Job, root: Path) -> dict[str, Any] | None:
         },
     }
     # The registry name, not a module:Class (the sweep's run directories use it too).
-    name = make_system(job.system).name
-    cache = root / "certificates" / name / job.method / f"seed{job.seed}.json"
+    cache = root / "certificates" / system_name(job.system) / job.method / f"seed{job.seed}.json"
     if cache.is_file():
         cached = json.loads(cache.read_text())
         if cached.get("run_fingerprint") == fingerprint:

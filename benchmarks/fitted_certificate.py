@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from cac.experiments.sweep import job_dir
 from cac.runtime import cached_cells, publish, run_table_parser
 
 FIT_STATES = 8192
@@ -44,7 +45,7 @@ def fit_cell(root: Path, system: str, algo: str, seed: int, steps: int) -> dict[
     from cac.rundir import RunPaths
     from cac.systems import make_system
 
-    run = RunPaths.of(root / "runs" / system / algo / f"seed{seed}")
+    run = RunPaths.of(job_dir(root, system, algo, seed))
     config = from_dict(TrainConfig, json.loads(run.config.read_text()))
     lam = config.cac.ccm.lam
     true = make_system(system)

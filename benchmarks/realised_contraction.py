@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from cac.eval.metrics import mean_ci95
+from cac.experiments.sweep import job_dir
 from cac.runtime import cached_cells, publish, run_table_parser
 
 EPISODES = 100
@@ -41,7 +42,7 @@ def run_cell(root: Path, system: str, algo: str, seed: int) -> dict[str, Any]:
     from cac.rundir import RunPaths
     from cac.systems import make_system
 
-    run = RunPaths.of(root / "runs" / system / algo / f"seed{seed}")
+    run = RunPaths.of(job_dir(root, system, algo, seed))
     config = from_dict(TrainConfig, json.loads(run.config.read_text()))
     lam = config.cac.ccm.lam
     true = make_system(system)
@@ -122,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         for system in systems
         for algo in algos
         for seed in range(args.seeds)
-        if (Path(args.runs) / "runs" / system / algo / f"seed{seed}").is_dir()
+        if job_dir(args.runs, system, algo, seed).is_dir()
     ]
 
     def compute(key: str) -> dict[str, Any]:

@@ -5,7 +5,9 @@ the test bank.
     python benchmarks/contraction.py --systems car,pvtol,neurallander,quadrotor,turtlebot \\
         --seeds 10 --workers 2 [--report-only]
 
-One resumable sweep (``benchmarks/runs/contraction/``; rerun the same command to continue). For
+One resumable sweep (``benchmarks/runs/contraction/``; rerun the same command to continue);
+``--set KEY=VALUE`` overrides every job's preset as ``cac sweep --set`` does, and ``--systems``
+takes a ``module:Class`` of one's own. For
 every finished run: test MAUC (``summary.json``); for the methods with a metric (CAC, its
 no-entropy ablation and the identity-penalty ablation, whose CMG trains as CAC's: M = I is only
 in its actor's penalty), the certificate of ``cac certify`` in the run's learned metric, at the

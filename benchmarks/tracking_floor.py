@@ -91,20 +91,25 @@ def relaxed(name: str, u_factor: float, x_factor: float) -> ControlAffineSystem:
 
 
 def scores(system: ControlAffineSystem, controller: Controller, bank: EvalBank) -> dict[str, Any]:
-    """MAUC per episode, the mean final normalised error, and the final |δp_x| of episodes that
-    start behind (δp_x < 0) and ahead of their reference."""
+    """MAUC per episode, the mean final normalised error, the final |δp_x| of episodes that
+    start behind (δp_x < 0) and ahead of their reference, the share of steps at X's bound on
+    v_x, and the share of steps where the plant clips some input to U."""
     r = rollout(system, controller, bank)
     norm = normalised_error(r.error_norm)
     final = norm.gather(1, r.steps[:, None])[:, 0]
     last = r.steps[:, None, None].expand(-1, 1, r.x.shape[2])
     dpx_end = (r.x.gather(1, last) - r.x_ref.gather(1, last))[:, 0, 0]
     behind = bank.x_err[:, 0] < 0
+    # r.u is what the plant applied, already clipped to U; steps past an episode's end are padding.
+    at_u_bound = ((r.u <= system.u_min.to(r.u)) | (r.u >= system.u_max.to(r.u))).any(-1)
+    live = torch.arange(r.u.shape[1])[None, :] < r.steps[:, None]
     return {
         "mauc": mauc(norm, r.steps, r.length, system.spec.dt),
         "final": float(final.mean()),
         "dpx_behind": float(dpx_end[behind].abs().mean()),
         "dpx_ahead": float(dpx_end[~behind].abs().mean()),
         "v_x_at_bound": float((r.x[:, 1:, 3].abs() >= AT_BOUND * system.x_max[3]).float().mean()),
+        "saturated": float(at_u_bound[live].float().mean()),
     }
 
 

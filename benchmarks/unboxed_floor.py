@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
                 "mauc": mean_ci95([float(s["mauc"].mean()) for s in per_seed]),
                 **{
                     k: float(np.mean([s[k] for s in per_seed]))
-                    for k in ("final", "dpx_behind", "dpx_ahead", "v_x_at_bound")
+                    for k in ("final", "dpx_behind", "dpx_ahead", "v_x_at_bound", "saturated")
                 },
             }
         )
@@ -101,17 +101,20 @@ def main(argv: list[str] | None = None) -> int:
         "Test bank (100 × 10). MAUC: mean ± 95% CI over episodes clustered by reference "
         "(oracle, LQR) or over seeds (runs). Final: mean normalised error at the last step. "
         "|δp_x| at the end, in metres, of the episodes that start behind and ahead of their "
-        "reference. v_x at bound: share of the robot's steps with |v_x| at X's bound (2 m/s).",
+        "reference. v_x at bound: share of the robot's steps with |v_x| at X's bound (2 m/s). "
+        "Saturated: share of the steps where the plant clips some input to U.",
         "",
-        "| controller | test MAUC | final | \\|δp_x\\| end, behind | ahead | v_x at bound |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| controller | test MAUC | final | \\|δp_x\\| end, behind | ahead | v_x at bound "
+        "| saturated |",
+        "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         mean, ci = r["mauc"]
         ci_text = "" if ci is None else f" ± {ci:.3f}"
         lines.append(
             f"| {r['what']} | {mean:.3f}{ci_text} | {r['final']:.3f} | {r['dpx_behind']:.3f} "
-            f"| {r['dpx_ahead']:.3f} | {100 * r['v_x_at_bound']:.0f}% |"
+            f"| {r['dpx_ahead']:.3f} | {100 * r['v_x_at_bound']:.0f}% "
+            f"| {100 * r['saturated']:.0f}% |"
         )
     given = sys.argv[1:] if argv is None else argv
     machine = machine_info(" ".join(["python benchmarks/unboxed_floor.py", *given]))

@@ -84,6 +84,8 @@ def main(argv: list[str] | None = None) -> int:
                     k: float(np.mean([s[k] for s in per_seed]))
                     for k in ("final", "dpx_behind", "dpx_ahead", "v_x_at_bound", "saturated")
                 },
+                "final_ci95": mean_ci95([s["final"] for s in per_seed])[1],
+                "final_per_seed": [s["final"] for s in per_seed],
             }
         )
 
@@ -99,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
         + ".",
         "",
         "Test bank (100 × 10). MAUC: mean ± 95% CI over episodes clustered by reference "
-        "(oracle, LQR) or over seeds (runs). Final: mean normalised error at the last step. "
+        "(oracle, LQR) or over seeds (runs). Final: mean normalised error at the last step (± 95% "
+        "CI over seeds for the runs). "
         "|δp_x| at the end, in metres, of the episodes that start behind and ahead of their "
         "reference. v_x at bound: share of the robot's steps with |v_x| at X's bound (2 m/s). "
         "Saturated: share of the steps where the plant clips some input to U.",
@@ -111,8 +114,10 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         mean, ci = r["mauc"]
         ci_text = "" if ci is None else f" ± {ci:.3f}"
+        final_ci = r.get("final_ci95")
+        final = f"{r['final']:.3f}" + ("" if final_ci is None else f" ± {final_ci:.3f}")
         lines.append(
-            f"| {r['what']} | {mean:.3f}{ci_text} | {r['final']:.3f} | {r['dpx_behind']:.3f} "
+            f"| {r['what']} | {mean:.3f}{ci_text} | {final} | {r['dpx_behind']:.3f} "
             f"| {r['dpx_ahead']:.3f} | {100 * r['v_x_at_bound']:.0f}% "
             f"| {100 * r['saturated']:.0f}% |"
         )

@@ -172,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def finished(key: str) -> bool:
         name, system, algo, seed = key.split("/")
-        return (job_dir(roots[name], system, algo, seed) / "summary.json").is_file()
+        return (job_dir(roots[name], system, algo, int(seed)) / "summary.json").is_file()
 
     command = " ".join(["python", *sys.argv])
 

@@ -32,27 +32,28 @@ from typing import Any
 
 import numpy as np
 
-from cac.algos.presets import parse_overrides
+from cac.algos.methods import method_parts
+from cac.algos.presets import check_read, parse_overrides
 from cac.eval.metrics import mean_ci95
 from cac.experiments.report import interquartile_mean
 from cac.experiments.sweep import Job, check_existing, finished_record, plan, run_sweep
 from cac.io import write_json
 from cac.rundir import RunPaths
 from cac.runtime import SYSTEMS, machine_info, write_report
-from cac.systems import make_system, system_name
+from cac.systems import make_system
 
 METHODS = ("cac", "ppo", "cac-fixed-metric", "cac-no-entropy", "cac-identity-penalty")
 STATES = 1024
 
 
-def applies(system: str, method: str) -> bool:
-    """Whether ``method`` is a distinct method on ``system`` in ``quick``: the identity-penalty
-    ablation needs a preset with a certificate penalty (the others always apply)."""
+def applies(system: str, method: str, overrides: dict[str, Any]) -> bool:
+    """Whether ``method`` is a distinct method on ``system`` in ``quick`` with ``overrides``:
+    the identity-penalty ablation needs a certificate penalty (the others always apply)."""
     if method != "cac-identity-penalty":
         return True
     from cac.algos.presets import preset_config
 
-    return preset_config("cac", system, "quick", 0).cac.actor_certificate > 0
+    return preset_config("cac", system, "quick", 0, **overrides).cac.actor_certificate > 0
 
 
 def jobs_of(
@@ -67,7 +68,7 @@ def jobs_of(
         job
         for system in systems
         for method in methods
-        if applies(system, method)
+        if applies(system, method, overrides or {})
         for job in plan([system], [method], range(seeds), "quick", root, overrides)
     ]
 
@@ -90,8 +91,8 @@ def certificate(job: Job, root: Path) -> dict[str, Any] | None:
             )
         },
     }
-    # The registry name, not a module:Class (the sweep's run directories use it too).
-    cache = root / "certificates" / system_name(job.system) / job.method / f"seed{job.seed}.json"
+    # Laid out as the sweep's run directories (a module:Class under its registry name).
+    cache = (root / "certificates" / Path(job.out).relative_to(root / "runs")).with_suffix(".json")
     if cache.is_file():
         cached = json.loads(cache.read_text())
         if cached.get("run_fingerprint") == fingerprint:
@@ -209,7 +210,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     root = Path(args.out)
     overrides = parse_overrides(args.set)
-    jobs = jobs_of(args.systems.split(","), args.methods.split(","), args.seeds, root, overrides)
+    methods = args.methods.split(",")
+    check_read([method_parts(m)[0] for m in methods], args.systems.split(","), "quick", overrides)
+    jobs = jobs_of(args.systems.split(","), methods, args.seeds, root, overrides)
     if args.report_only:
         check_existing(jobs)  # never tabulate a run of another config than the one asked for
         results = [finished_record(j) for j in jobs]

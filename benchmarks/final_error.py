@@ -12,7 +12,9 @@ test-bank episode's last step (``test/episodes.csv``'s ``final_norm_error``, the
 1 000 episodes) beside its test MAUC (``summary.json``), and gives per system the mean ± 95% CI
 over seeds and the differences paired by seed, CAC minus each other method, with their 95% t
 intervals. ``--runs`` takes sweep roots (``runs/SYSTEM/ALGO/seedS`` under each); a run is read
-from the first root that holds it. Reads finished runs only; writes ``OUT.{md,json}``.
+from the first root where it has finished, and the runs of one system must share a preset and
+a budget. A system some of whose seeds have not finished is left out, and named. Writes
+``OUT.{md,json}``.
 """
 
 from __future__ import annotations
@@ -24,12 +26,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy import stats
 
-from cac.eval.metrics import mean_ci95
+from cac.eval.metrics import mean_ci95, paired_t_ci95
 from cac.experiments.sweep import job_dir
 from cac.io import write_json
 from cac.rundir import RunPaths
+from cac.runs import load_run_config
 from cac.runtime import machine_info, publish, run_table_parser
 
 METHODS = ("cac", "cac-fixed-metric", "ppo")
@@ -44,15 +46,21 @@ def run_values(roots: list[Path], system: str, algo: str, seed: int) -> dict[str
             with episodes.open(newline="") as f:
                 final = [float(row["final_norm_error"]) for row in csv.DictReader(f)]
             mauc = json.loads(run.summary.read_text())["mauc_mean"]
-            return {"root": str(root), "final": float(np.mean(final)), "mauc": float(mauc)}
+            config = load_run_config(run.root)
+            return {
+                "root": str(root),
+                "budget": f"{config.preset}, {config.total_steps:,} steps",
+                "final": float(np.mean(final)),
+                "mauc": float(mauc),
+            }
     return None
 
 
 def paired(a: list[float], b: list[float]) -> str:
     """Mean of a − b ± its 95% t interval over the pairs, and how often a is lower."""
-    d = np.asarray(a) - np.asarray(b)
-    half = stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d))
-    return f"{d.mean():+.3f} ± {half:.3f} ({int((d < 0).sum())}/{len(d)})"
+    mean, half = paired_t_ci95(a, b)
+    lower = sum(x < y for x, y in zip(a, b, strict=True))
+    return f"{mean:+.3f}" + ("" if half is None else f" ± {half:.3f}") + f" ({lower}/{len(a)})"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -69,11 +77,19 @@ def main(argv: list[str] | None = None) -> int:
     if algos[0] != "cac":
         raise SystemExit("--algos must start with cac, the method the others are paired with")
     cells: dict[str, dict[str, list[dict[str, Any]]]] = {}
+    missing: list[str] = []
     for system in args.systems.split(","):
         for algo in algos:
             found = [run_values(roots, system, algo, seed) for seed in range(args.seeds)]
-            if all(v is not None for v in found):
-                cells.setdefault(system, {})[algo] = [v for v in found if v is not None]
+            if any(v is None for v in found):
+                missing.append(system)
+                break
+            cells.setdefault(system, {})[algo] = [v for v in found if v is not None]
+        else:
+            budgets = {v["budget"] for runs in cells[system].values() for v in runs}
+            if len(budgets) > 1:
+                raise SystemExit(f"{system}: runs of different budgets ({'; '.join(budgets)})")
+    cells = {system: by_algo for system, by_algo in cells.items() if system not in missing}
 
     def interval(values: list[float]) -> str:
         mean, half = mean_ci95(values)
@@ -85,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
         f"episodes of a run; mean ± 95% CI over seeds 0–{args.seeds - 1}); CAC minus each "
         "other method paired by seed, mean ± 95% t interval (CAC lower on k of n seeds), for "
         "the final error and for the test MAUC. A system appears where every method has all "
-        "its seeds finished.",
+        "its seeds finished" + (f"; left out: {', '.join(missing)}." if missing else "."),
         "",
         "| system | "
         + " | ".join(f"{a}: final" for a in algos)
@@ -95,8 +111,6 @@ def main(argv: list[str] | None = None) -> int:
         "|---|" + "---:|" * (len(algos) + 2 * len(others)),
     ]
     for system, by_algo in cells.items():
-        if "cac" not in by_algo or any(o not in by_algo for o in others):
-            continue
         cac = by_algo["cac"]
         finals = [interval([v["final"] for v in by_algo[a]]) for a in algos]
         diffs = [

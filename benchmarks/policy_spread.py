@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cac.experiments.sweep import job_dir
+from cac.rundir import RunPaths
 from cac.runtime import machine_info, publish
 
 METHODS = ("cac", "ppo", "cac-fixed-metric")
@@ -54,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     for root in args.runs.split(","):
         for algo in args.algos.split(","):
             paths = [
-                Path(root) / "runs" / args.system / algo / f"seed{seed}" / "policy.pt"
+                RunPaths.of(job_dir(root, args.system, algo, seed)).policy
                 for seed in range(args.seeds)
             ]
             values = [spread(p) for p in paths if p.is_file()]

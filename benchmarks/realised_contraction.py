@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         for system in systems
         for algo in algos
         for seed in range(args.seeds)
-        if job_dir(args.runs, system, algo, seed).is_dir()
+        if (job_dir(args.runs, system, algo, seed) / "summary.json").is_file()
     ]
 
     def compute(key: str) -> dict[str, Any]:

@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from cac.cli import main as cac
+from cac.experiments.sweep import job_dir
 
 METHODS = ("cac", "ppo", "cac-fixed-metric")
 STUDIES = {
@@ -36,7 +37,9 @@ STUDIES = {
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--runs", type=Path, default=Path("benchmarks/runs/contraction/runs"))
+    parser.add_argument(
+        "--runs", type=Path, default=Path("benchmarks/runs/contraction"), help="a sweep's root"
+    )
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/robustness-v2"))
     parser.add_argument(
@@ -46,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     wanted = {s for s in args.systems.split(",") if s} or {s for s, _ in STUDIES}
 
     def runs(system: str) -> list[str] | None:
-        dirs = [args.runs / system / m / f"seed{s}" for m in METHODS for s in range(args.seeds)]
+        dirs = [job_dir(args.runs, system, m, s) for m in METHODS for s in range(args.seeds)]
         missing = [d for d in dirs if not (d / "summary.json").is_file()]
         if missing:
             print(f"skipped {system}: {len(missing)} runs unfinished, e.g. {missing[0]}")

@@ -93,7 +93,8 @@ def relaxed(name: str, u_factor: float, x_factor: float) -> ControlAffineSystem:
 def scores(system: ControlAffineSystem, controller: Controller, bank: EvalBank) -> dict[str, Any]:
     """MAUC per episode, the mean final normalised error, the final |δp_x| of episodes that
     start behind (δp_x < 0) and ahead of their reference, the share of steps at X's bound on
-    v_x, and the share of steps where the plant clips some input to U."""
+    v_x, and the share of steps where the plant clips some input to U (both over the steps the
+    episodes ran)."""
     r = rollout(system, controller, bank)
     norm = normalised_error(r.error_norm)
     final = norm.gather(1, r.steps[:, None])[:, 0]
@@ -103,12 +104,14 @@ def scores(system: ControlAffineSystem, controller: Controller, bank: EvalBank) 
     # r.u is what the plant applied, already clipped to U; steps past an episode's end are padding.
     at_u_bound = ((r.u <= system.u_min.to(r.u)) | (r.u >= system.u_max.to(r.u))).any(-1)
     live = torch.arange(r.u.shape[1])[None, :] < r.steps[:, None]
+    # x[:, k + 1] is the state control k led to.
+    at_x_bound = r.x[:, 1:, 3].abs() >= AT_BOUND * system.x_max[3]
     return {
         "mauc": mauc(norm, r.steps, r.length, system.spec.dt),
         "final": float(final.mean()),
         "dpx_behind": float(dpx_end[behind].abs().mean()),
         "dpx_ahead": float(dpx_end[~behind].abs().mean()),
-        "v_x_at_bound": float((r.x[:, 1:, 3].abs() >= AT_BOUND * system.x_max[3]).float().mean()),
+        "v_x_at_bound": float(at_x_bound[live].float().mean()),
         "saturated": float(at_u_bound[live].float().mean()),
     }
 

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from cac.eval.metrics import mean_ci95
+from cac.eval.metrics import mean_ci95, paired_t_ci95
 from cac.experiments.sweep import Job, check_existing, finished_record, job_dir, plan, run_sweep
 from cac.rundir import RunPaths
 from cac.runtime import machine_info, write_report
@@ -74,12 +74,10 @@ def matched(learned: Job, out: str) -> Job:
 
 def paired(a: list[float], b: list[float], higher_is_better: bool = False) -> str:
     """Mean of a − b with its 95% t interval over the pairs, and how often a is the better."""
-    from scipy import stats
-
-    d = np.asarray(a) - np.asarray(b)
-    half = stats.t.ppf(0.975, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else 0
-    better = int((d > 0).sum() if higher_is_better else (d < 0).sum())
-    return f"{d.mean():+.3f} ± {half:.3f} (the true model's better on {better}/{len(d)})"
+    mean, half = paired_t_ci95(a, b)
+    better = sum((x > y) if higher_is_better else (x < y) for x, y in zip(a, b, strict=True))
+    interval = "" if half is None else f" ± {half:.3f}"
+    return f"{mean:+.3f}{interval} (the true model's better on {better}/{len(a)})"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,14 +1,15 @@
 """The unboxed NeuralLander: what its references ask, and what a true-model controller reaches.
 
-    python benchmarks/unboxed_floor.py --runs benchmarks/runs/unboxed-neurallander \\
+    python benchmarks/unboxed_floor.py --runs benchmarks/runs/unboxed-neurallander --seeds 10 \\
         --out benchmarks/results/unboxed_neurallander/floor
 
 The system is ``benchmarks/systems/unboxed_neurallander.py`` (U's half-widths × 3, velocities
 within ±2 m/s). On its own banks: the share of the test references' steps on a bound of X or at
 the reference clip of U, the oracle of ``tracking_floor.py`` (the true residual force cancelled,
-PD gains chosen on the validation bank from the same grid), LQR on the true model, and every
-finished run under ``--runs`` scored alike (test MAUC, the final normalised error, the final
-|δp_x| behind and ahead, the share of steps at a velocity bound). Writes ``OUT.{md,json}``.
+PD gains chosen on the validation bank from the same grid), LQR on the true model, and the
+finished runs of seeds 0 … S − 1 (``--seeds``) under ``--runs`` scored alike: test MAUC, the
+final normalised error, the final |δp_x| behind and ahead, the share of steps at a velocity
+bound and with an input clipped to U. Writes ``OUT.{md,json}``.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ SYSTEM = "unboxed_neurallander:NeuralLanderUnboxed"
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     parser.add_argument("--runs", default="benchmarks/runs/unboxed-neurallander")
-    parser.add_argument("--seeds", type=int, default=3, help="seeds 0 … S − 1 of each method")
+    parser.add_argument("--seeds", type=int, default=10, help="seeds 0 … S − 1 of each method")
     parser.add_argument("--out", default="benchmarks/results/unboxed_neurallander/floor")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
@@ -72,9 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     cells: dict[str, list[dict[str, Any]]] = {}
     for record in records:
         if system_name(record.system) == system.name and record.seed < args.seeds:
-            cells.setdefault(record.method, []).append(
-                scores(system, load_controller(record.path), test)
-            )
+            run = scores(system, load_controller(record.path), test)
+            cells.setdefault(record.method, []).append({**run, "seed": record.seed})
     for method, per_seed in sorted(cells.items()):
         rows.append(
             {
@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
                     for k in ("final", "dpx_behind", "dpx_ahead", "v_x_at_bound", "saturated")
                 },
                 "final_ci95": mean_ci95([s["final"] for s in per_seed])[1],
-                "final_per_seed": [s["final"] for s in per_seed],
+                "final_per_seed": {str(s["seed"]): s["final"] for s in per_seed},
             }
         )
 

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from cac.eval.metrics import mauc, mean_ci95, normalised_error
+from cac.eval.metrics import mauc, mean_ci95, normalised_error, paired_t_ci95
 
 
 def test_mauc_full_length_constant_and_linear():
@@ -59,3 +59,13 @@ def test_mean_ci95():
     assert mean_ci95([3.0]) == (3.0, None)
     with pytest.raises(ValueError, match="non-finite"):
         mean_ci95([1.0, float("nan")])
+
+
+def test_paired_t_ci95_is_the_t_interval_of_the_differences():
+    # d = (1, 2, 3): mean 2, s = 1; t(0.975, 2) = 4.302653 (Student's table).
+    mean, half = paired_t_ci95([1.5, 2.0, 3.25], [0.5, 0.0, 0.25])
+    assert mean == pytest.approx(2.0)
+    assert half == pytest.approx(4.302653 / math.sqrt(3), rel=1e-6)
+    assert paired_t_ci95([1.0], [0.5]) == (0.5, None)
+    with pytest.raises(ValueError, match="as many a as b"):
+        paired_t_ci95([1.0, 2.0], [1.0])

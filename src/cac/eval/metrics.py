@@ -50,6 +50,20 @@ def mean_ci95(values: Tensor | list[float]) -> tuple[float, float | None]:
     return mean, 1.96 * float(v.std(unbiased=True)) / math.sqrt(v.numel())
 
 
+def paired_t_ci95(a: list[float], b: list[float]) -> tuple[float, float | None]:
+    """Mean of the paired differences a − b and the half-width t₀.₉₇₅,ₙ₋₁·s/√n of its 95%
+    t interval (None for fewer than two pairs): the interval of a paired comparison over a few
+    seeds, where 1.96 would be too narrow."""
+    from scipy import stats
+
+    if len(a) != len(b):
+        raise ValueError(f"paired_t_ci95 needs as many a as b, got {len(a)} and {len(b)}")
+    mean, half = mean_ci95([x - y for x, y in zip(a, b, strict=True)])
+    if half is None:
+        return mean, None
+    return mean, half / 1.96 * float(stats.t.ppf(0.975, len(a) - 1))
+
+
 def clustered_mean_ci95(
     values: Tensor | list[float], clusters: Tensor | list[int]
 ) -> tuple[float, float | None]:

@@ -67,7 +67,8 @@ class Oracle:
 def relaxed(name: str, u_factor: float, x_factor: float) -> ControlAffineSystem:
     """System ``name`` with U's half-widths × ``u_factor`` and X's × ``x_factor`` along the
     coordinates that are not positions (the box the simulator clips the state to; positions
-    keep theirs, whose bounds end an episode), both about their centres."""
+    keep theirs, whose bounds end an episode, and wrapped angles their [0, 2π]), both about
+    their centres."""
     nominal = make_system(name)
     spec = nominal.spec
 
@@ -85,7 +86,7 @@ def relaxed(name: str, u_factor: float, x_factor: float) -> ControlAffineSystem:
     changed = dataclasses.replace(
         spec,
         u_bounds=widen(spec.u_bounds, u_factor),
-        x_bounds=widen(spec.x_bounds, x_factor, spec.position_idx),
+        x_bounds=widen(spec.x_bounds, x_factor, spec.position_idx + spec.wrapped_idx),
     )
     return type(type(nominal).__name__, (type(nominal),), {"SPEC": changed})()
 

@@ -37,7 +37,7 @@ from cac.eval.metrics import clustered_mean_ci95, mauc, mean_ci95, normalised_er
 from cac.runs import find_runs, load_controller
 from cac.runtime import machine_info, write_report
 from cac.sim.tracking import Observation
-from cac.systems import make_system
+from cac.systems import make_system, system_name
 from cac.systems.base import ControlAffineSystem
 from cac.systems.neural_lander import NeuralLander
 
@@ -136,46 +136,71 @@ def reference_stats(system: ControlAffineSystem) -> dict[str, dict[str, float]]:
     }
 
 
+def oracle_row(
+    system: NeuralLander, test: EvalBank, validation: EvalBank, label: str
+) -> dict[str, Any]:
+    """The oracle on ``system`` with the gains of :data:`GAINS` whose validation MAUC is the
+    lowest (each gain's in ``validation_mauc``), scored on ``test`` (:func:`scores`)."""
+    validated = {
+        g: float(scores(system, Oracle(system, *g), validation)["mauc"].mean()) for g in GAINS
+    }
+    chosen = min(GAINS, key=validated.__getitem__)
+    result = scores(system, Oracle(system, *chosen), test)
+    return {
+        "what": f"oracle, {label}",
+        "gains": list(chosen),
+        "validation_mauc": {f"{g[0]:g}, {g[1]:g}": v for g, v in validated.items()},
+        "mauc": clustered_mean_ci95(result.pop("mauc"), test.ref_index),
+        **result,
+    }
+
+
 def oracle_rows(test: EvalBank, validation: EvalBank) -> list[dict[str, Any]]:
-    rows = []
-    for label, u_factor, x_factor in CONDITIONS:
-        system = cast(NeuralLander, relaxed("neurallander", u_factor, x_factor))
-        chosen = min(
-            GAINS,
-            key=lambda g: float(scores(system, Oracle(system, *g), validation)["mauc"].mean()),
+    return [
+        oracle_row(
+            cast(NeuralLander, relaxed("neurallander", u_factor, x_factor)),
+            test,
+            validation,
+            label,
         )
-        result = scores(system, Oracle(system, *chosen), test)
-        rows.append(
-            {
-                "what": f"oracle, {label}",
-                "gains": list(chosen),
-                "mauc": clustered_mean_ci95(result.pop("mauc"), test.ref_index),
-                **result,
-            }
-        )
-    return rows
+        for label, u_factor, x_factor in CONDITIONS
+    ]
 
 
-def run_rows(root: str, test: EvalBank) -> list[dict[str, Any]]:
-    system = make_system("neurallander")
+def run_rows(
+    root: str,
+    test: EvalBank,
+    system: ControlAffineSystem,
+    label: str,
+    seeds: int | None = None,
+) -> list[dict[str, Any]]:
+    """Per method, the finished runs of ``system`` under ``root`` (seeds below ``seeds``, if
+    given) scored on ``test`` (:func:`scores`): means over seeds, the MAUC's and the final
+    error's 95% CI, and each seed's final error."""
     cells: dict[str, list[dict[str, Any]]] = {}
     records, _ = find_runs(root)
     for record in records:
-        if record.system == "neurallander" and (Path(record.path) / "policy.pt").is_file():
-            cells.setdefault(record.method, []).append(
-                scores(system, load_controller(record.path), test)
-            )
+        if (
+            system_name(record.system) == system.name
+            and (seeds is None or record.seed < seeds)
+            and (Path(record.path) / "policy.pt").is_file()
+        ):
+            run = scores(system, load_controller(record.path), test)
+            cells.setdefault(record.method, []).append({**run, "seed": record.seed})
     rows = []
     for method, per_seed in sorted(cells.items()):
         rows.append(
             {
-                "what": f"{method} (trained runs), nominal",
+                "what": f"{method} {label}",
+                "method": method,
                 "seeds": len(per_seed),
                 "mauc": mean_ci95([float(s["mauc"].mean()) for s in per_seed]),
                 **{
                     k: float(np.mean([s[k] for s in per_seed]))
-                    for k in ("final", "dpx_behind", "dpx_ahead", "v_x_at_bound")
+                    for k in ("final", "dpx_behind", "dpx_ahead", "v_x_at_bound", "saturated")
                 },
+                "final_ci95": mean_ci95([s["final"] for s in per_seed])[1],
+                "final_per_seed": {str(s["seed"]): s["final"] for s in per_seed},
             }
         )
     return rows
@@ -218,7 +243,9 @@ def main(argv: list[str] | None = None) -> int:
     nominal = make_system("neurallander")
     test, validation = make_bank(nominal, "test"), make_bank(nominal, "validation")
     refs = {name: reference_stats(make_system(name)) for name in REFERENCE_SYSTEMS}
-    rows = oracle_rows(test, validation) + run_rows(args.runs, test)
+    rows = oracle_rows(test, validation) + run_rows(
+        args.runs, test, nominal, "(trained runs), nominal"
+    )
     lqr = lqr_rows(args.runs)
 
     def shares(values: dict[str, float]) -> str:

@@ -19,7 +19,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent / "systems"))
@@ -28,12 +27,10 @@ from unboxed_neurallander import NeuralLanderUnboxed
 
 from cac.control.lqr import LQRController
 from cac.eval.banks import make_bank
-from cac.eval.metrics import clustered_mean_ci95, mean_ci95
+from cac.eval.metrics import clustered_mean_ci95
 from cac.io import write_json
-from cac.runs import find_runs, load_controller
 from cac.runtime import machine_info, publish
-from cac.systems import system_name
-from tracking_floor import GAINS, Oracle, reference_stats, scores
+from tracking_floor import oracle_row, reference_stats, run_rows, scores
 
 SYSTEM = "unboxed_neurallander:NeuralLanderUnboxed"
 
@@ -48,46 +45,21 @@ def main(argv: list[str] | None = None) -> int:
     system = NeuralLanderUnboxed()
     test, validation = make_bank(system, "test"), make_bank(system, "validation")
     refs = reference_stats(system)
-    validated = {
-        g: float(scores(system, Oracle(system, *g), validation)["mauc"].mean()) for g in GAINS
-    }
-    chosen = min(GAINS, key=validated.__getitem__)
-    rows: list[dict[str, Any]] = []
-    oracle = scores(system, Oracle(system, *chosen), test)
-    rows.append(
-        {
-            "what": f"oracle, gains {chosen[0]:g}, {chosen[1]:g}",
-            "mauc": clustered_mean_ci95(oracle.pop("mauc"), test.ref_index),
-            **oracle,
-        }
-    )
+    oracle = oracle_row(system, test, validation, "unboxed")
+    validated = oracle["validation_mauc"]
+    oracle["what"] = f"oracle, gains {oracle['gains'][0]:g}, {oracle['gains'][1]:g}"
     lqr = scores(system, LQRController(system), test)
-    rows.append(
+    rows: list[dict[str, Any]] = [
+        oracle,
         {
             "what": "LQR, true model",
             "mauc": clustered_mean_ci95(lqr.pop("mauc"), test.ref_index),
             **lqr,
-        }
-    )
-    records, _ = find_runs(args.runs)
-    cells: dict[str, list[dict[str, Any]]] = {}
-    for record in records:
-        if system_name(record.system) == system.name and record.seed < args.seeds:
-            run = scores(system, load_controller(record.path), test)
-            cells.setdefault(record.method, []).append({**run, "seed": record.seed})
-    for method, per_seed in sorted(cells.items()):
-        rows.append(
-            {
-                "what": f"{method} ({len(per_seed)} seeds)",
-                "mauc": mean_ci95([float(s["mauc"].mean()) for s in per_seed]),
-                **{
-                    k: float(np.mean([s[k] for s in per_seed]))
-                    for k in ("final", "dpx_behind", "dpx_ahead", "v_x_at_bound", "saturated")
-                },
-                "final_ci95": mean_ci95([s["final"] for s in per_seed])[1],
-                "final_per_seed": {str(s["seed"]): s["final"] for s in per_seed},
-            }
-        )
+        },
+        *run_rows(args.runs, test, system, "", args.seeds),
+    ]
+    for row in rows[2:]:
+        row["what"] = f"{row['method']} ({row['seeds']} seeds)"
 
     def shares(values: dict[str, float]) -> str:
         held = [f"{name} {100 * v:.0f}%" for name, v in values.items() if v >= 0.01]
@@ -97,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         f"`{SYSTEM}`: test references' steps with a state at X's bound: "
         f"{shares(refs['state_at_bound'])}; with a control at the reference clip 0.75 · U: "
         f"{shares(refs['control_at_clip'])}. The oracle's validation MAUC per gains (k_p, k_d): "
-        + ", ".join(f"{g[0]:g}, {g[1]:g}: {v:.3f}" for g, v in validated.items())
+        + ", ".join(f"{g}: {v:.3f}" for g, v in validated.items())
         + ".",
         "",
         "Test bank (100 × 10). MAUC: mean ± 95% CI over episodes clustered by reference "
@@ -126,11 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     title = "# The unboxed NeuralLander: references, oracle, LQR and the trained runs"
     publish(out.with_suffix(".md"), [title, "", *lines], machine)
-    validation_mauc = {f"{g[0]:g}, {g[1]:g}": v for g, v in validated.items()}
-    write_json(
-        out.with_suffix(".json"),
-        {"machine": machine, "references": refs, "validation": validation_mauc, "rows": rows},
-    )
+    write_json(out.with_suffix(".json"), {"machine": machine, "references": refs, "rows": rows})
     return 0
 
 
